@@ -1,0 +1,123 @@
+"""Synthetic episodes with known masks: what the browser test and the quality benchmark run on.
+
+A coloured disk moves over a textured background while a distractor square drifts the other way and a
+grey bar sweeps across, occluding the disk for part of the episode. The ground-truth relevance mask is
+the *visible* part of the disk (the occluder is in front of it), anti-aliased at the edge so it is a
+continuous alpha like the ones the tool produces. Deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+
+@dataclass(frozen=True)
+class SyntheticEpisode:
+    frames: np.ndarray  # [T, H, W, 3] uint8
+    masks: np.ndarray  # [T, H, W] float32 in [0, 1]: the visible target disk
+    centers: np.ndarray  # [T, 2] (x, y) of the disk centre
+
+
+def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A smooth, low-contrast multi-scale noise background (a table top), so flow has texture to lock on."""
+    out = np.zeros((h, w, 3), np.float32)
+    for scale, amp in ((4, 40.0), (8, 25.0), (16, 12.0)):
+        small = rng.normal(0.0, 1.0, (h // scale + 2, w // scale + 2, 3)).astype(np.float32)
+        up = np.asarray(Image.fromarray(((small - small.min()) / np.ptp(small) * 255).astype(np.uint8)).resize(
+            (w + 2 * scale, h + 2 * scale), Image.BICUBIC), np.float32)[:h, :w] / 255.0 - 0.5
+        out += amp * up
+    base = np.array([150.0, 135.0, 110.0], np.float32)
+    return np.clip(base + out, 0, 255)
+
+
+def _disk_alpha(h: int, w: int, cx: float, cy: float, r: float) -> np.ndarray:
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    d = np.sqrt((xx + 0.5 - cx) ** 2 + (yy + 0.5 - cy) ** 2)
+    return np.clip(r - d + 0.5, 0.0, 1.0)
+
+
+def make_episode(
+    n_frames: int = 24, size: tuple[int, int] = (96, 128), *, seed: int = 0, occluder: bool = True,
+    distractor: bool = True,
+) -> SyntheticEpisode:
+    """Build one episode. ``size`` is (H, W)."""
+    if n_frames < 1:
+        raise ValueError(f"n_frames must be >= 1, got {n_frames}")
+    h, w = size
+    rng = np.random.default_rng(seed)
+    bg = _texture(rng, h, w)
+    r = 0.16 * min(h, w)
+    color = np.array([220.0, 40.0, 40.0], np.float32)
+    frames, masks, centers = [], [], []
+    for t in range(n_frames):
+        s = t / max(n_frames - 1, 1)
+        cx = w * (0.25 + 0.5 * s)
+        cy = h * (0.5 + 0.12 * np.sin(2 * np.pi * s))
+        img = bg.copy()
+        if distractor:
+            # A blue square moving right-to-left in the upper band; it is not task-relevant.
+            sx, sy, half = w * (0.8 - 0.5 * s), h * 0.2, 0.09 * min(h, w)
+            x0, x1 = int(round(sx - half)), int(round(sx + half))
+            y0, y1 = int(round(sy - half)), int(round(sy + half))
+            img[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = (40.0, 70.0, 210.0)
+        a = _disk_alpha(h, w, cx, cy, r)
+        img = img * (1 - a[..., None]) + color * a[..., None]
+        vis = a.copy()
+        if occluder:
+            # A vertical grey bar sweeping right-to-left, in front of the disk mid-episode.
+            bx, half_w = w * (0.95 - 0.7 * s), 0.05 * w
+            x0, x1 = int(round(bx - half_w)), int(round(bx + half_w))
+            x0, x1 = max(x0, 0), max(x1, 0)
+            img[:, x0:x1] = (90.0, 90.0, 95.0)
+            vis[:, x0:x1] = 0.0
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+        masks.append(vis.astype(np.float32))
+        centers.append((cx, cy))
+    return SyntheticEpisode(np.stack(frames), np.stack(masks), np.asarray(centers, np.float32))
+
+
+def write_frames(episode: SyntheticEpisode, folder: str | Path) -> list[Path]:
+    """Write frames as ``00000.png`` ... into ``folder`` (created); returns the paths."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for i, f in enumerate(episode.frames):
+        p = folder / f"{i:05d}.png"
+        Image.fromarray(f).save(p)
+        paths.append(p)
+    return paths
+
+
+def prompt_points(mask: np.ndarray, *, n_pos: int = 1, n_neg: int = 3, seed: int = 0) -> list[tuple[float, float, int]]:
+    """Points a script places from a ground-truth mask: positives deep inside, negatives far outside.
+
+    Positive points are the pixels farthest from the mask edge (what an annotator clicks: the middle);
+    negatives are random pixels at least a few pixels away from the object. Returns ``(x, y, label)``
+    with label 1 positive, 0 negative, in pixel coordinates of the mask.
+    """
+    from scipy import ndimage
+
+    fg = mask > 0.5
+    if not fg.any():
+        raise ValueError("the ground-truth mask is empty: nothing to place positive points on")
+    rng = np.random.default_rng(seed)
+    inside = ndimage.distance_transform_edt(fg)
+    pts: list[tuple[float, float, int]] = []
+    work = inside.copy()
+    for _ in range(n_pos):
+        y, x = np.unravel_index(int(np.argmax(work)), work.shape)
+        if work[y, x] <= 0:
+            break
+        pts.append((float(x) + 0.5, float(y) + 0.5, 1))
+        yy, xx = np.ogrid[: work.shape[0], : work.shape[1]]
+        work[(yy - y) ** 2 + (xx - x) ** 2 < (0.5 * inside[y, x] + 1) ** 2] = 0
+    outside = ndimage.distance_transform_edt(~fg)
+    far = np.argwhere(outside > max(4.0, 0.08 * min(mask.shape)))
+    if len(far) and n_neg:
+        for y, x in far[rng.choice(len(far), size=min(n_neg, len(far)), replace=False)]:
+            pts.append((float(x) + 0.5, float(y) + 0.5, 0))
+    return pts
