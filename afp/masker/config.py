@@ -56,8 +56,8 @@ class MaskerConfig(BaseModel):
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.d_model % self.gn_groups:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by gn_groups ({self.gn_groups})")
-        if self.d_model % 2:
-            raise ValueError("d_model must be even (sine position embedding and temporal half-channel split)")
+        if self.d_model % 4:
+            raise ValueError(f"d_model ({self.d_model}) must be divisible by 4 (sine position embedding, half-channel split)")
         return self
 
 

@@ -1,0 +1,292 @@
+"""Attention probabilities for a few query rows, from a layer's query and key tensors.
+
+Fused attention kernels (SDPA, flash attention) return no weights, and asking a model for eager weights
+materialises every layer's full ``L x L`` matrix, most of which AFP never reads. AFP only needs the rows
+of the queries that decide the action (action tokens, or the tokens just before them) restricted to the
+image-key columns. This module recomputes exactly those rows,
+
+    P[b, h, r, :] = softmax(q[b, h, rows[r]] . k[b, h', :]^T * scale + mask[b, h, rows[r], :]),
+
+with the softmax normaliser taken over *all* keys (so the values equal the rows of the full eager
+softmax), then averages over heads and rows and keeps the image columns. Memory is
+``O(B x H x rows x L)`` per layer instead of ``O(B x H x L x L)``, and the result keeps its graph, so the
+AFP loss back-propagates into the q and k projections.
+
+Conventions (those of ``torch.nn.functional.scaled_dot_product_attention``):
+
+- ``q`` is ``[B, H, Lq, d]``, ``k`` is ``[B, Hk, Lk, d]`` with ``H % Hk == 0`` (grouped-query attention:
+  query head ``h`` reads key head ``h // (H // Hk)``, as ``repeat_kv``/``repeat_interleave`` do).
+- A boolean mask is True where attention is *allowed*; a float mask is *added* to the scores. Entries
+  that are ``-inf`` or at most half the dtype's most negative value (HuggingFace uses ``finfo.min``) count
+  as masked. Any mask broadcastable to ``[B, H, Lq, Lk]`` works.
+- A query row whose keys are all masked has no attention distribution. It is left out of the row
+  average (not counted as zeros), and a sample whose selected rows are all fully masked gets an all-zero
+  result, which :func:`afp.grounding.afp_loss` counts as "zero attention" and leaves out. No NaN is
+  produced in the values or the gradients.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import torch
+
+__all__ = [
+    "ProbeResult",
+    "LayerProbes",
+    "probe_attention",
+    "probe_attention_rows",
+    "causal_row_mask",
+    "in_backward",
+]
+
+
+def _as_index(x: torch.Tensor | Sequence[int], name: str, device: torch.device) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        x = torch.as_tensor(list(x), dtype=torch.long)
+    if x.dtype not in (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8):
+        raise TypeError(f"{name} must hold integer positions, got dtype {x.dtype}")
+    return x.to(device=device, dtype=torch.long)
+
+
+def _check_qk(q: torch.Tensor, k: torch.Tensor) -> tuple[int, int, int, int, int, int]:
+    if q.dim() != 4 or k.dim() != 4:
+        raise ValueError(
+            f"q must be [B, H, Lq, d] and k [B, Hk, Lk, d]; got q {tuple(q.shape)} and k {tuple(k.shape)}"
+        )
+    b, h, lq, d = q.shape
+    bk, hk, lk, dk = k.shape
+    if bk != b:
+        raise ValueError(f"q and k disagree on the batch size: {b} vs {bk}")
+    if dk != d:
+        raise ValueError(f"q and k disagree on the head dimension: {d} vs {dk}")
+    if hk <= 0 or h % hk != 0:
+        raise ValueError(f"query heads ({h}) must be a multiple of key heads ({hk}) for grouped-query attention")
+    return b, h, lq, d, hk, lk
+
+
+def _gather_rows(x: torch.Tensor, rows: torch.Tensor, dim: int) -> torch.Tensor:
+    """Select query rows along ``dim`` (= -2 of a [B, H, L, *] tensor): ``rows`` is [R] or [B, R]."""
+    if rows.dim() == 1:
+        return x.index_select(dim, rows)
+    # Per-sample rows [B, R]: gather along the row dimension, broadcasting over heads and the last dim.
+    b = rows.shape[0]
+    if x.shape[0] == 1 and b > 1:
+        x = x.expand(b, *x.shape[1:])
+    idx = rows.view(b, 1, rows.shape[1], 1).expand(b, x.shape[1], rows.shape[1], x.shape[-1])
+    return x.gather(dim, idx)
+
+
+def _mask_rows(
+    mask: torch.Tensor, rows: torch.Tensor | None, b: int, h: int, lq: int, lk: int, n_rows: int
+) -> torch.Tensor:
+    """The selected query rows of a mask broadcastable to [B, H, Lq, Lk], as [B or 1, H or 1, R, Lk].
+
+    ``rows=None`` means the mask's rows are already the selected ones (or a single broadcast row).
+    """
+    while mask.dim() < 4:
+        mask = mask.unsqueeze(0)
+    if mask.dim() != 4:
+        raise ValueError(f"attention mask must broadcast to [B, H, Lq, Lk], got shape {tuple(mask.shape)}")
+    mb, mh, mq, mk = mask.shape
+    if mb not in (1, b) or mh not in (1, h) or mq not in (1, lq) or mk not in (1, lk):
+        raise ValueError(
+            f"attention mask of shape {tuple(mask.shape)} does not broadcast to [B={b}, H={h}, Lq={lq}, Lk={lk}]"
+        )
+    if mk == 1:
+        mask = mask.expand(mb, mh, mq, lk)
+    if rows is None or mq == 1:
+        return mask.expand(mb, mh, n_rows, lk) if mq == 1 else mask
+    return _gather_rows(mask, rows, dim=2)
+
+
+def _keep_and_bias(mask: torch.Tensor | None) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Split a mask into (allowed bool, additive bias or None)."""
+    if mask is None:
+        return None, None
+    if mask.dtype == torch.bool:
+        return mask, None
+    if not mask.is_floating_point():
+        raise TypeError(f"attention mask must be bool (True = attend) or float (added to scores), got {mask.dtype}")
+    threshold = torch.finfo(mask.dtype).min / 2
+    keep = mask > threshold  # -inf and finfo.min-style entries are masked; NaN counts as masked too
+    return keep, mask
+
+
+@dataclass
+class ProbeResult:
+    """What one probe call gives: a-bar for one layer and the bookkeeping behind it.
+
+    - ``attention``: ``[B, N_img]`` mean over heads and valid rows of the probabilities on the image keys.
+    - ``valid_rows``: ``[B, R]`` bool, False for rows whose keys were all masked.
+    """
+
+    attention: torch.Tensor
+    valid_rows: torch.Tensor
+
+
+def probe_attention_rows(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    query_rows: torch.Tensor | Sequence[int] | None,
+    *,
+    mask: torch.Tensor | None = None,
+    scale: float | None = None,
+    rows_already_selected: bool = False,
+    compute_dtype: torch.dtype = torch.float32,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Full-key softmax probabilities for the selected rows: ``([B, H, R, Lk], valid_rows [B, R])``.
+
+    ``query_rows`` is ``[R]`` (the same rows for every sample) or ``[B, R]`` (per-sample rows, e.g. when
+    action tokens sit at different positions because prompts have different lengths). With
+    ``rows_already_selected=True``, ``q`` already holds only those rows (``[B, H, R, d]``) and
+    ``query_rows`` is only used to pick the mask rows (it may then be None when ``mask`` is None or has
+    a single query row). Computed in ``compute_dtype`` (float32 by default) for a stable softmax.
+    """
+    b, h, lq, d, hk, lk = _check_qk(q, k)
+    device = q.device
+    rows = None if query_rows is None else _as_index(query_rows, "query_rows", device)
+    if rows is not None:
+        if rows.dim() not in (1, 2) or (rows.dim() == 2 and rows.shape[0] != b):
+            raise ValueError(f"query_rows must be [R] or [B={b}, R], got shape {tuple(rows.shape)}")
+        if rows.numel() == 0:
+            raise ValueError("query_rows is empty: select at least one query row")
+    if rows_already_selected:
+        q_sel = q
+        n_rows = lq
+        if rows is not None and rows.shape[-1] != n_rows:
+            raise ValueError(f"q holds {n_rows} selected rows but query_rows has {rows.shape[-1]}")
+    else:
+        if rows is None:
+            raise ValueError("query_rows is required unless rows_already_selected=True")
+        if int(rows.min()) < 0 or int(rows.max()) >= lq:
+            raise IndexError(f"query_rows must lie in [0, {lq}), got values in [{int(rows.min())}, {int(rows.max())}]")
+        q_sel = _gather_rows(q, rows, dim=2)
+        n_rows = rows.shape[-1]
+    scale = 1.0 / math.sqrt(d) if scale is None else float(scale)
+
+    # Grouped-query attention without copying k: [B, Hk, G, R, d] x [B, Hk, Lk, d] -> [B, Hk, G, R, Lk].
+    groups = h // hk
+    qg = q_sel.to(compute_dtype).reshape(b, hk, groups, n_rows, d)
+    scores = torch.einsum("bkgrd,bkld->bkgrl", qg, k.to(compute_dtype)) * scale
+    scores = scores.reshape(b, h, n_rows, lk)
+
+    keep, bias = _keep_and_bias(mask)
+    if keep is not None:
+        m_rows = keep.shape[-2] if keep.dim() >= 2 else 1
+        if rows_already_selected and m_rows in (1, n_rows):
+            sel, mask_lq = None, m_rows  # the mask already holds the selected rows (or one broadcast row)
+        else:
+            if rows is None:
+                raise ValueError("the mask has full query length; pass query_rows to select its rows")
+            sel, mask_lq = rows, (m_rows if rows_already_selected else lq)
+        keep = _mask_rows(keep, sel, b, h, mask_lq, lk, n_rows)
+        bias = None if bias is None else _mask_rows(bias, sel, b, h, mask_lq, lk, n_rows)
+        keep = torch.broadcast_to(keep, scores.shape)
+        if bias is not None:
+            scores = scores + torch.where(keep, torch.broadcast_to(bias, scores.shape).to(compute_dtype), 0.0)
+        scores = scores.masked_fill(~keep, float("-inf"))
+        row_ok = keep.any(dim=-1)  # [B, H, R]
+        # A fully masked row would softmax to NaN; give it finite scores and zero it afterwards.
+        scores = torch.where(row_ok.unsqueeze(-1), scores, torch.zeros((), dtype=compute_dtype, device=device))
+        probs = torch.softmax(scores, dim=-1) * row_ok.unsqueeze(-1).to(compute_dtype)
+        valid_rows = row_ok.all(dim=1)  # a row is valid when every head can attend somewhere
+    else:
+        probs = torch.softmax(scores, dim=-1)
+        valid_rows = torch.ones(b, n_rows, dtype=torch.bool, device=device)
+    return probs, valid_rows
+
+
+def probe_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    query_rows: torch.Tensor | Sequence[int] | None,
+    key_cols: torch.Tensor | Sequence[int],
+    *,
+    mask: torch.Tensor | None = None,
+    scale: float | None = None,
+    rows_already_selected: bool = False,
+    compute_dtype: torch.dtype = torch.float32,
+) -> ProbeResult:
+    """a-bar of one layer: mean over heads and valid query rows of ``softmax(q k^T * scale + mask)`` on ``key_cols``.
+
+    Returns a :class:`ProbeResult` whose ``attention`` is ``[B, len(key_cols)]`` (float32 by default, graph
+    kept). ``key_cols`` are key positions in the order the TokenGrid lists image tokens
+    (``TokenGrid.key_indices()``). See the module docstring for mask and GQA conventions.
+    """
+    cols = _as_index(key_cols, "key_cols", q.device)
+    if cols.dim() != 1 or cols.numel() == 0:
+        raise ValueError(f"key_cols must be a non-empty 1-D list of key positions, got shape {tuple(cols.shape)}")
+    lk = k.shape[-2] if k.dim() == 4 else -1
+    if k.dim() == 4 and (int(cols.min()) < 0 or int(cols.max()) >= lk):
+        raise IndexError(f"key_cols must lie in [0, {lk}), got values in [{int(cols.min())}, {int(cols.max())}]")
+    probs, valid_rows = probe_attention_rows(
+        q, k, query_rows, mask=mask, scale=scale, rows_already_selected=rows_already_selected,
+        compute_dtype=compute_dtype,
+    )
+    img = probs.index_select(-1, cols)  # [B, H, R, N]
+    h = probs.shape[1]
+    weight = valid_rows.to(img.dtype)  # [B, R]
+    n_valid = weight.sum(dim=1).clamp(min=1.0)  # samples with no valid row end up all-zero
+    att = torch.einsum("bhrn,br->bn", img, weight) / (h * n_valid).unsqueeze(-1)
+    return ProbeResult(att, valid_rows)
+
+
+def causal_row_mask(
+    query_rows: torch.Tensor, key_len: int, key_padding: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Boolean causal mask for selected rows: ``[B or 1, 1, R, Lk]``, True where row ``r`` may see key ``j``.
+
+    ``key_padding`` is the usual ``[B, Lk]`` attention mask (1/True = real token); padded keys are masked.
+    Used when a host model runs fused causal attention with no explicit mask (``is_causal=True``).
+    """
+    rows = query_rows if query_rows.dim() == 2 else query_rows.unsqueeze(0)
+    keys = torch.arange(key_len, device=rows.device)
+    allowed = keys.view(1, 1, -1) <= rows.unsqueeze(-1)  # [B|1, R, Lk]
+    if key_padding is not None:
+        allowed = allowed & key_padding.to(device=rows.device, dtype=torch.bool).unsqueeze(1)
+    return allowed.unsqueeze(1)
+
+
+def in_backward() -> bool:
+    """True while autograd runs a backward pass (e.g. a gradient-checkpointing recompute).
+
+    Probes called from forward hooks use it to record forward passes only: a checkpointed layer's
+    recompute calls attention again, and recording it would count that layer twice.
+    """
+    current = getattr(torch._C, "_current_graph_task_id", None)
+    return current is not None and current() != -1
+
+
+@dataclass
+class LayerProbes:
+    """Per-layer probe results collected during one forward pass, in call order.
+
+    ``stacked()`` gives ``[n_layers, B, N]`` and ``mean()`` the layer average a-bar ``[B, N]``.
+    """
+
+    layers: list[torch.Tensor] = field(default_factory=list)
+    layer_ids: list[int] = field(default_factory=list)
+
+    def add(self, attention: torch.Tensor, layer_id: int | None = None) -> None:
+        if in_backward():
+            return
+        self.layers.append(attention)
+        self.layer_ids.append(len(self.layer_ids) if layer_id is None else int(layer_id))
+
+    def clear(self) -> None:
+        self.layers.clear()
+        self.layer_ids.clear()
+
+    def __len__(self) -> int:
+        return len(self.layers)
+
+    def stacked(self) -> torch.Tensor:
+        if not self.layers:
+            raise RuntimeError("no attention was recorded: the probed layers did not run during this forward pass")
+        return torch.stack(self.layers)
+
+    def mean(self) -> torch.Tensor:
+        return self.stacked().mean(dim=0)

@@ -1,0 +1,138 @@
+"""The fine-tuning run configuration: one pydantic model, loadable from YAML, overridable with key=value.
+
+Every field has a default that works for a small CPU run; the full config is printed at start and saved
+with the run, so a run can always be reproduced from its own folder.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class OptimConfig(_Strict):
+    name: Literal["adamw", "adam", "sgd"] = "adamw"
+    lr: float = Field(1e-4, gt=0)
+    weight_decay: float = Field(1e-4, ge=0)
+    betas: tuple[float, float] = (0.9, 0.999)
+    momentum: float = 0.9  # sgd only
+    grad_clip: float | None = Field(10.0, description="max global grad norm; null disables clipping")
+
+
+class ScheduleConfig(_Strict):
+    name: Literal["constant", "cosine", "linear"] = "constant"
+    warmup_steps: int = Field(0, ge=0)
+    min_lr_ratio: float = Field(0.0, ge=0, le=1)
+
+
+class AFPConfig(_Strict):
+    """The grounding loss and how it is combined with the action loss."""
+
+    lam: float = Field(0.1, ge=0, description="weight of L_AFP")
+    mode: Literal["pcgrad", "weighted", "off"] = "pcgrad"
+    reduction: Literal["sum", "mean"] = Field("sum", description="sum = paper's squared L2; mean = reference code")
+    per_layer: bool = Field(False, description="loss per layer then averaged, instead of on the layer mean")
+    eps: float = Field(0.01, ge=0, description="samples whose pooled mask sums below eps are left out")
+    detach_normaliser: bool = False
+
+    @property
+    def active(self) -> bool:
+        return self.mode != "off" and self.lam > 0
+
+
+class FinetuneConfig(_Strict):
+    adapter: str
+    dataset: str
+    masks: str | None = Field("auto", description="mask store path, 'feature', 'none' or 'auto'")
+    pretrained: str | None = Field(None, description="local folder or hub id; None builds a fresh policy")
+    policy: dict[str, Any] = Field(default_factory=dict, description="policy config overrides for the adapter")
+    episodes: list[int] | None = None
+    output_dir: Path = Path("runs/finetune")
+    steps: int = Field(1000, gt=0)
+    batch_size: int = Field(8, gt=0)
+    seed: int = 0
+    device: str = "cpu"
+    num_workers: int = Field(0, ge=0)
+    log_every: int = Field(10, gt=0)
+    save_every: int = Field(500, gt=0)
+    keep_checkpoints: int = Field(2, gt=0)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
+    afp: AFPConfig = Field(default_factory=AFPConfig)
+
+    @field_validator("device")
+    @classmethod
+    def _device(cls, v: str) -> str:
+        if not (v == "cpu" or v.startswith("cuda") or v == "mps"):
+            raise ValueError(f"device must be cpu, cuda[:N] or mps, got {v!r}")
+        return v
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)
+
+
+# Fields that may differ between a run and its resumption (everything else must match).
+RESUMABLE_CHANGES = {"steps", "log_every", "save_every", "keep_checkpoints", "num_workers", "output_dir"}
+
+
+def parse_set(assignments: list[str]) -> dict[str, Any]:
+    """``["afp.lam=0.5", "policy.dim_model=64"]`` -> nested dict; values parsed as YAML scalars/lists."""
+    out: dict[str, Any] = {}
+    for item in assignments:
+        if "=" not in item:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        key, raw = item.split("=", 1)
+        key = key.strip()
+        if not key:
+            raise ValueError(f"--set has an empty key in {item!r}")
+        value = yaml.safe_load(raw) if raw.strip() else None
+        node = out
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ValueError(f"--set {key}: {p} is not a section")
+        node[parts[-1]] = value
+    return out
+
+
+def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = deep_merge(out[k], v)
+        else:
+            out[k] = v
+    return out
+
+
+def load_config(path: str | Path | None = None, *, options: dict[str, Any] | None = None,
+                sets: list[str] | None = None) -> FinetuneConfig:
+    """YAML file, then explicit options, then ``--set`` overrides; raises pydantic ``ValidationError``."""
+    data: dict[str, Any] = {}
+    if path is not None:
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"config file {p} not found")
+        loaded = yaml.safe_load(p.read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"config file {p} must hold a mapping, got {type(loaded).__name__}")
+        data = loaded
+    data = deep_merge(data, {k: v for k, v in (options or {}).items() if v is not None})
+    data = deep_merge(data, parse_set(sets or []))
+    return FinetuneConfig.model_validate(data)
+
+
+def format_validation_error(e: ValidationError) -> str:
+    lines = ["invalid configuration:"]
+    for err in e.errors():
+        loc = ".".join(str(x) for x in err["loc"]) or "(root)"
+        lines.append(f"  {loc}: {err['msg']}")
+    return "\n".join(lines)

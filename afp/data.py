@@ -1,0 +1,170 @@
+"""LeRobot v3 datasets with per-frame relevance masks, and deterministic batches for exact resume.
+
+Masks come from a dataset feature (``observation.afp_mask.<camera>``) or a separate mask store keyed by
+(episode, frame, camera). Batches are a pure function of (seed, step), so resuming at step ``k`` sees
+exactly the batches an uninterrupted run would have seen, with or without worker processes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from torch.utils.data import Dataset, default_collate
+
+from afp.extras import require_package
+from afp.mask_store import MaskStore, MaskStoreError, camera_short_name, mask_feature_key
+
+DEFAULT_STORE_DIRNAME = "afp_masks"
+
+
+class DatasetError(RuntimeError):
+    """The dataset (or its masks) cannot be used as asked; the message says why."""
+
+
+def _repo_and_root(dataset: str) -> tuple[str, Path | None]:
+    path = Path(dataset).expanduser()
+    if path.exists():
+        if not (path / "meta" / "info.json").exists():
+            raise DatasetError(f"{path} exists but is not a LeRobot v3 dataset (no meta/info.json)")
+        return f"local/{path.name}", path
+    if "/" in dataset and not dataset.startswith((".", "/")):
+        return dataset, None  # a hub id; LeRobot fetches it when a hub is reachable
+    raise DatasetError(f"dataset {dataset!r} not found: give a local LeRobot v3 folder or a hub id 'user/name'")
+
+
+def load_metadata(dataset: str) -> Any:
+    """``LeRobotDatasetMetadata`` for a local folder or a hub id."""
+    require_package("lerobot", "lerobot")
+    from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+
+    repo_id, root = _repo_and_root(dataset)
+    try:
+        return LeRobotDatasetMetadata(repo_id, root=root)
+    except Exception as e:  # noqa: BLE001 - surface a user-level message
+        raise DatasetError(f"could not read dataset metadata of {dataset!r}: {e}") from e
+
+
+def resolve_mask_source(dataset: str, masks: str | None, cameras: Sequence[str], features: dict) -> MaskStore | str | None:
+    """Where masks come from: a MaskStore, the string ``"feature"``, or ``None`` (no masks).
+
+    ``masks`` is a store path, ``"feature"``, ``"none"``, or ``"auto"``/None (the dataset's own
+    ``afp_masks`` store if present, else mask features if present, else none).
+    """
+    shorts = [camera_short_name(c) for c in cameras]
+    has_features = all(mask_feature_key(c) in features for c in shorts)
+    if masks == "none":
+        return None
+    if masks in (None, "auto"):
+        root = Path(dataset)
+        if (root / DEFAULT_STORE_DIRNAME / "index.json").exists():
+            masks = str(root / DEFAULT_STORE_DIRNAME)
+        elif has_features:
+            return "feature"
+        else:
+            return None
+    if masks == "feature":
+        if not has_features:
+            missing = [mask_feature_key(c) for c in shorts if mask_feature_key(c) not in features]
+            raise DatasetError(f"dataset has no mask features {missing}; give --masks STORE or add the features")
+        return "feature"
+    try:
+        store = MaskStore(masks)
+    except MaskStoreError as e:
+        raise DatasetError(str(e)) from e
+    missing = [c for c in shorts if c not in store.cameras]
+    if missing:
+        raise DatasetError(f"mask store {masks} has no masks for cameras {missing} (has {sorted(store.cameras)})")
+    return store
+
+
+class MaskedLeRobotDataset(Dataset):
+    """A ``LeRobotDataset`` whose samples also carry ``observation.afp_mask.<camera>`` ``[1, H, W]``."""
+
+    def __init__(
+        self,
+        dataset: str,
+        *,
+        cameras: Sequence[str],
+        delta_timestamps: dict[str, list[float]] | None = None,
+        masks: str | None = "auto",
+        require_masks: bool = True,
+        episodes: list[int] | None = None,
+        video_backend: str = "pyav",
+    ) -> None:
+        require_package("lerobot", "lerobot")
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        repo_id, root = _repo_and_root(dataset)
+        try:
+            self.base = LeRobotDataset(repo_id, root=root, delta_timestamps=delta_timestamps, episodes=episodes,
+                                       video_backend=video_backend)
+        except Exception as e:  # noqa: BLE001
+            raise DatasetError(f"could not open dataset {dataset!r}: {e}") from e
+        self.cameras = [camera_short_name(c) for c in cameras]
+        self.source = resolve_mask_source(dataset, masks, cameras, self.base.meta.features)
+        if self.source is None and require_masks:
+            raise DatasetError(
+                f"AFP needs relevance masks but dataset {dataset!r} has neither an '{DEFAULT_STORE_DIRNAME}' store "
+                f"nor mask features for cameras {self.cameras}. Give --masks STORE (e.g. from `afp masks predict`), "
+                "or train without AFP (--set afp.mode=off)."
+            )
+        if len(self.base) == 0:
+            raise DatasetError(f"dataset {dataset!r} has no frames")
+
+    @property
+    def meta(self) -> Any:
+        return self.base.meta
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, idx: int) -> dict[str, Any]:
+        item = self.base[idx]
+        if isinstance(self.source, MaskStore):
+            ep, frame = int(item["episode_index"]), int(item["frame_index"])
+            for cam in self.cameras:
+                item[mask_feature_key(cam)] = self.source.get(ep, frame, cam).unsqueeze(0)
+        elif self.source == "feature":
+            for cam in self.cameras:
+                m = item[mask_feature_key(cam)]
+                if m.dim() == 4:  # observation history stacked by delta timestamps: use the current frame
+                    m = m[-1]
+                item[mask_feature_key(cam)] = m
+        return item
+
+
+def batch_indices(step: int, batch_size: int, n: int, seed: int) -> list[int]:
+    """Sample indices of training step ``step``: epochs of seeded permutations, read in order."""
+    if n <= 0:
+        raise ValueError("dataset is empty")
+    start = step * batch_size
+    out: list[int] = []
+    epoch, pos = divmod(start, n)
+    perm = None
+    while len(out) < batch_size:
+        if perm is None:
+            g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+            perm = torch.randperm(n, generator=g).tolist()
+        take = perm[pos : pos + batch_size - len(out)]
+        out.extend(take)
+        pos += len(take)
+        if pos >= n:
+            epoch, pos, perm = epoch + 1, 0, None
+    return out
+
+
+class StepBatches(Dataset):
+    """Item ``k`` is the collated batch of training step ``first_step + k`` (for ``DataLoader(batch_size=None)``)."""
+
+    def __init__(self, dataset: Dataset, *, batch_size: int, seed: int, first_step: int, last_step: int) -> None:
+        self.dataset, self.batch_size, self.seed = dataset, batch_size, seed
+        self.first_step, self.last_step = first_step, last_step
+
+    def __len__(self) -> int:
+        return max(0, self.last_step - self.first_step)
+
+    def __getitem__(self, k: int) -> dict[str, Any]:
+        idx = batch_indices(self.first_step + k, self.batch_size, len(self.dataset), self.seed)  # type: ignore[arg-type]
+        return default_collate([self.dataset[i] for i in idx])

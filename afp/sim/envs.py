@@ -1,0 +1,180 @@
+"""robosuite environments with afp's scene control mixed in, plus the task environments afp adds.
+
+:func:`scene_env_class` wraps any robosuite manipulation env class so that
+
+* every reset is a function of an episode seed (task layout via ``env.rng`` and its samplers, robot
+  start noise, OOD distractors), set with :meth:`AfpSceneMixin.afp_prepare` before ``env.reset()``;
+* OOD resets add the seed's distractors and rebuild the model (a hard reset), ID resets do not;
+* the task's relevant bodies are known, for masks (:mod:`afp.sim.masks`) and distractor keep-outs.
+
+robosuite is imported inside functions: this module is imported only by code that simulates.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Sequence
+
+import numpy as np
+
+from afp.sim.backend import import_robosuite
+from afp.sim.scene import (
+    DistractorPlan,
+    build_distractor,
+    check_setting,
+    plan_distractors,
+    reseed_samplers,
+    sample_distractor_poses,
+    scene_rng,
+    task_keepouts,
+    texture_library,
+)
+
+
+class AfpSceneMixin:
+    """Seeded ID/OOD scenes for a robosuite env. Put it first in the bases (it calls ``super()``)."""
+
+    afp_keepout_bodies: tuple[str, ...] = ()
+    afp_exclude_distractors: tuple[str, ...] = ()
+
+    def __init__(self, *args, **kwargs) -> None:
+        self._afp_seed = 0
+        self._afp_setting = "id"
+        self._afp_plan = DistractorPlan()
+        self._afp_built_plan: DistractorPlan | None = None
+        self._afp_distractors: list = []
+        super().__init__(*args, **kwargs)
+
+    # -- public ---------------------------------------------------------------------------------------
+    def afp_prepare(self, seed: int, setting: str) -> None:
+        """Fix the next ``reset()``'s scene: layout, robot noise and (OOD) distractors from ``seed``."""
+        setting = check_setting(setting)
+        self._afp_seed = int(seed)
+        self._afp_setting = setting
+        if setting == "ood":
+            self._afp_plan = plan_distractors(seed, exclude=self.afp_exclude_distractors, textures=texture_library())
+        else:
+            self._afp_plan = DistractorPlan()
+        self.hard_reset = self._afp_plan != self._afp_built_plan
+        self.rng = scene_rng(seed, 0)
+        reseed_samplers(getattr(self, "placement_initializer", None), self.rng)
+
+    def afp_reset(self, seed: int, setting: str) -> dict:
+        self.afp_prepare(seed, setting)
+        return self.reset()
+
+    @property
+    def afp_distractor_names(self) -> list[str]:
+        return [d.name for d in self._afp_distractors]
+
+    # -- robosuite hooks ------------------------------------------------------------------------------
+    def _load_model(self) -> None:
+        super()._load_model()
+        self._afp_distractors = [build_distractor(s) for s in self._afp_plan.items]
+        if self._afp_distractors:
+            self.model.merge_objects(self._afp_distractors)
+        self._afp_built_plan = self._afp_plan
+        reseed_samplers(getattr(self, "placement_initializer", None), self.rng)
+
+    def _reset_internal(self) -> None:
+        super()._reset_internal()
+        if self._afp_distractors:
+            self._place_distractors()
+
+    def _place_distractors(self) -> None:
+        sim = self.sim
+        sim.forward()
+        model, data = sim.model._model, sim.data._data
+        eef = data.site_xpos[self.robots[0].eef_site_id["right"]]
+        keepouts = task_keepouts(model, data, self.afp_keepout_bodies, eef[:2])
+        radii = [float(d.horizontal_radius) for d in self._afp_distractors]
+        table = np.asarray(self.table_offset, float)
+        half = np.asarray(self.table_full_size[:2], float) / 2 * 0.85
+        poses = sample_distractor_poses(self._afp_seed, radii, keepouts, table_xy=(table[0], table[1]), half_extent=(half[0], half[1]))
+        for obj, (x, y, yaw) in zip(self._afp_distractors, poses):
+            z = table[2] - float(obj.bottom_offset[2]) + 0.004
+            quat = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+            sim.data.set_joint_qpos(obj.joints[0], np.concatenate([[x, y, z], quat]))
+        sim.forward()
+
+
+@lru_cache(maxsize=None)
+def scene_env_class(base: type) -> type:
+    """``base`` with :class:`AfpSceneMixin` mixed in (cached, so each base gets one class)."""
+    return type(f"Afp{base.__name__}", (AfpSceneMixin, base), {})
+
+
+def uniform_sampler(name: str, objects: Sequence, x_range, y_range, reference_pos, *, rotation=None, z_offset: float = 0.01):
+    """A robosuite UniformRandomSampler (its rng is re-pointed per episode by :func:`reseed_samplers`)."""
+    import_robosuite()
+    from robosuite.utils.placement_samplers import UniformRandomSampler
+
+    return UniformRandomSampler(
+        name=name,
+        mujoco_objects=list(objects) if objects else None,
+        x_range=list(x_range),
+        y_range=list(y_range),
+        rotation=rotation,
+        rotation_axis="z",
+        ensure_object_boundary_in_range=False,
+        ensure_valid_placement=True,
+        reference_pos=reference_pos,
+        z_offset=z_offset,
+    )
+
+
+@lru_cache(maxsize=None)
+def stack_three_class() -> type:
+    """Stack Three: robosuite's Stack with a third cube; stack B <- A <- C (bottom to top)."""
+    import_robosuite()
+    from robosuite.environments.manipulation.stack import Stack
+    from robosuite.models.arenas import TableArena
+    from robosuite.models.objects import BoxObject
+    from robosuite.models.tasks import ManipulationTask
+    from robosuite.utils.mjcf_utils import CustomMaterial
+
+    class StackThree(Stack):
+        def _load_model(self) -> None:
+            # Stack._load_model builds a two-cube task; start from the robot-only base instead.
+            super(Stack, self)._load_model()
+            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
+            self.robots[0].robot_model.set_base_xpos(xpos)
+            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
+            arena.set_origin([0, 0, 0])
+            tex = {"type": "cube"}
+            mat = {"texrepeat": "1 1", "specular": "0.4", "shininess": "0.1"}
+            cubes = []
+            for name, half, rgba, texture in (
+                ("cubeA", 0.02, [1, 0, 0, 1], "WoodRed"),
+                ("cubeB", 0.025, [0, 1, 0, 1], "WoodGreen"),
+                ("cubeC", 0.02, [0, 0, 1, 1], "WoodBlue"),
+            ):
+                material = CustomMaterial(texture=texture, tex_name=f"{name}_tex", mat_name=f"{name}_mat", tex_attrib=tex, mat_attrib=mat)
+                cubes.append(BoxObject(name=name, size_min=[half] * 3, size_max=[half] * 3, rgba=rgba, material=material))
+            self.cubeA, self.cubeB, self.cubeC = cubes
+            if self.placement_initializer is not None:
+                self.placement_initializer.reset()
+                self.placement_initializer.add_objects(cubes)
+            else:
+                self.placement_initializer = uniform_sampler("ObjectSampler", cubes, [-0.10, 0.10], [-0.10, 0.10], self.table_offset)
+            self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=cubes)
+
+        def _setup_references(self) -> None:
+            super()._setup_references()
+            self.cubeC_body_id = self.sim.model.body_name2id(self.cubeC.root_body)
+
+        def _setup_observables(self):
+            # Stack's observables reference cubeA/cubeB only; afp reads state from the sim directly.
+            return super()._setup_observables()
+
+        def _check_success(self) -> bool:
+            pa = self.sim.data.body_xpos[self.cubeA_body_id]
+            pb = self.sim.data.body_xpos[self.cubeB_body_id]
+            pc = self.sim.data.body_xpos[self.cubeC_body_id]
+            gripper = self.robots[0].gripper["right"]
+            a_on_b = self.check_contact(self.cubeA, self.cubeB) and pa[2] > pb[2] + 0.03 and np.linalg.norm(pa[:2] - pb[:2]) < 0.03
+            c_on_a = self.check_contact(self.cubeC, self.cubeA) and pc[2] > pa[2] + 0.03 and np.linalg.norm(pc[:2] - pa[:2]) < 0.03
+            released = not self._check_grasp(gripper=gripper, object_geoms=self.cubeC) and not self._check_grasp(gripper=gripper, object_geoms=self.cubeA)
+            return bool(a_on_b and c_on_a and released)
+
+    return StackThree

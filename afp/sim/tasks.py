@@ -1,0 +1,231 @@
+"""The task registry: what each benchmark task is, what is relevant in it, and how the expert solves it.
+
+A :class:`TaskSpec` is plain data plus three factories (environment, expert, success), so listing tasks
+(``afp sim tasks``) never imports robosuite. The D1-style initial-state distributions follow MimicGen's
+idea (wider object placement than the robosuite defaults, free yaw); their exact ranges are ours and are
+stated per task below.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from importlib import resources
+from typing import Any, Callable
+
+import numpy as np
+
+from afp.sim.masks import ROBOT_PREFIXES
+
+DEFAULT_CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
+CONTROL_FREQ = 20
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    name: str
+    title: str
+    instruction: str
+    horizon: int
+    relevant_prefixes: tuple[str, ...]  # body-name prefixes of the task objects (the robot is added)
+    keepout_bodies: tuple[str, ...]  # bodies OOD distractors must keep clear of
+    env_factory: Callable[[], tuple[type, dict[str, Any]]] = field(repr=False)
+    expert_factory: Callable[[Any], Any] = field(repr=False)  # Sim -> PhaseMachine
+    exclude_distractors: tuple[str, ...] = ()
+    cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    init_distribution: str = ""
+
+    @property
+    def mask_prefixes(self) -> tuple[str, ...]:
+        """Everything that counts as relevant in the ground-truth mask: task objects, arm, gripper."""
+        return self.relevant_prefixes + ROBOT_PREFIXES
+
+
+# -- environments --------------------------------------------------------------------------------------
+def _base_kwargs() -> dict[str, Any]:
+    return dict(
+        robots="Panda",
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        use_camera_obs=False,
+        use_object_obs=False,
+        reward_shaping=False,
+        control_freq=CONTROL_FREQ,
+        ignore_done=True,
+        hard_reset=False,
+    )
+
+
+def _lift_env():
+    from robosuite.environments.manipulation.lift import Lift
+
+    from afp.sim.envs import uniform_sampler
+
+    kw = _base_kwargs()
+    kw["placement_initializer"] = uniform_sampler("ObjectSampler", None, [-0.10, 0.10], [-0.10, 0.10], (0, 0, 0.8))
+    return Lift, kw
+
+
+def _stack_env():
+    from robosuite.environments.manipulation.stack import Stack
+
+    return Stack, _base_kwargs()
+
+
+def _stack_three_env():
+    from afp.sim.envs import stack_three_class
+
+    return stack_three_class(), _base_kwargs()
+
+
+def _square_env():
+    from robosuite.environments.manipulation.nut_assembly import NutAssemblySquare
+    from robosuite.utils.placement_samplers import SequentialCompositeSampler
+
+    from afp.sim.envs import uniform_sampler
+
+    table = (0, 0, 0.82)
+    sampler = SequentialCompositeSampler(name="ObjectSampler")
+    sampler.append_sampler(uniform_sampler("SquareNutSampler", None, [-0.20, -0.06], [0.05, 0.25], table, z_offset=0.02))
+    sampler.append_sampler(uniform_sampler("RoundNutSampler", None, [-0.115, -0.11], [-0.225, -0.11], table, z_offset=0.02))
+    kw = _base_kwargs()
+    kw["placement_initializer"] = sampler
+    return NutAssemblySquare, kw
+
+
+# -- experts -------------------------------------------------------------------------------------------
+def _cube_yaw(body: str):
+    from afp.sim.experts import nearest_symmetric_yaw
+
+    return lambda s: nearest_symmetric_yaw(s.body_yaw(body), s.eef_yaw, np.pi / 2)
+
+
+def _lift_expert(sim):
+    from afp.sim.experts import CLOSE, OPEN, Phase, PhaseMachine, above
+
+    cube = lambda s: s.body_pos("cube_main")  # noqa: E731
+    return PhaseMachine(
+        [
+            Phase("approach", above(cube, 0.10), OPEN, yaw=_cube_yaw("cube_main"), tol=0.015),
+            Phase("descend", cube, OPEN, tol=0.01, max_steps=40, speed=0.3),
+            Phase("grasp", None, CLOSE, hold=10, tol=0.03, max_steps=15),
+            Phase("lift", None, CLOSE, offset=(0, 0, 0.15), tol=0.02, hold=10),
+        ]
+    )
+
+
+def _place_on(top: str, bottom: str, half_top: float, half_bottom: float):
+    from afp.sim.experts import pick_and_place
+
+    held = lambda s: s.body_pos(top)  # noqa: E731
+    goal = lambda s: s.body_pos(bottom) + np.array([0.0, 0.0, half_top + half_bottom + 0.004])  # noqa: E731
+    return pick_and_place(held, held, goal, grasp_yaw=_cube_yaw(top), release_above=0.006)
+
+
+def _stack_expert(sim):
+    from afp.sim.experts import PhaseMachine
+
+    return PhaseMachine(_place_on("cubeA_main", "cubeB_main", 0.02, 0.025))
+
+
+def _stack_three_expert(sim):
+    from afp.sim.experts import PhaseMachine
+
+    return PhaseMachine(_place_on("cubeA_main", "cubeB_main", 0.02, 0.025) + _place_on("cubeC_main", "cubeA_main", 0.02, 0.02))
+
+
+SQUARE_GRASP_YAW_OFFSET = np.pi / 2  # the Panda's fingers close across the nut's handle bar at this yaw
+
+
+def _square_expert(sim):
+    from afp.sim.experts import PhaseMachine, nearest_symmetric_yaw, pick_and_place, wrap
+
+    handle = lambda s: s.site_pos("SquareNut_handle_site")  # noqa: E731
+    centre = lambda s: s.body_pos("SquareNut_main")  # noqa: E731
+    peg_top = lambda s: s.body_pos("peg1") + np.array([0.0, 0.0, 0.1 + 0.03])  # noqa: E731
+    grasp_yaw = lambda s: nearest_symmetric_yaw(s.body_yaw("SquareNut_main") + SQUARE_GRASP_YAW_OFFSET, s.eef_yaw, np.pi)  # noqa: E731
+
+    def place_yaw(s):
+        # Turn the held nut so its square hole lines up with the axis-aligned peg. The square is symmetric
+        # under quarter turns; of those, skip the one that points the handle (and so the gripper) away
+        # from the robot: with the eef 5 cm beyond the peg the Panda is at the edge of its reach.
+        nut = s.body_yaw("SquareNut_main")
+        options = [np.pi / 2, np.pi, -np.pi / 2]
+        best = min(options, key=lambda o: abs(wrap(o - nut)))
+        return s.eef_yaw + wrap(best - nut)
+
+    return PhaseMachine(pick_and_place(handle, centre, peg_top, grasp_yaw=grasp_yaw, place_yaw=place_yaw, lift=0.08, release_above=0.0))
+
+
+# -- registry ------------------------------------------------------------------------------------------
+TASKS: dict[str, TaskSpec] = {
+    t.name: t
+    for t in (
+        TaskSpec(
+            name="lift",
+            title="Lift",
+            instruction="lift the red cube",
+            horizon=120,
+            relevant_prefixes=("cube_",),
+            keepout_bodies=("cube_main",),
+            env_factory=_lift_env,
+            expert_factory=_lift_expert,
+            init_distribution="cube xy uniform in +-0.10 m around the table centre, yaw uniform",
+        ),
+        TaskSpec(
+            name="stack",
+            title="Stack",
+            instruction="stack the red cube on the green cube",
+            horizon=250,
+            relevant_prefixes=("cubeA_", "cubeB_"),
+            keepout_bodies=("cubeA_main", "cubeB_main"),
+            env_factory=_stack_env,
+            expert_factory=_stack_expert,
+            init_distribution="robosuite Stack: both cubes xy uniform in +-0.08 m, yaw uniform",
+        ),
+        TaskSpec(
+            name="stack_three_d1",
+            title="Stack Three D1",
+            instruction="stack the red cube on the green cube, then the blue cube on the red cube",
+            horizon=500,
+            relevant_prefixes=("cubeA_", "cubeB_", "cubeC_"),
+            keepout_bodies=("cubeA_main", "cubeB_main", "cubeC_main"),
+            env_factory=_stack_three_env,
+            expert_factory=_stack_three_expert,
+            init_distribution="three cubes xy uniform in +-0.10 m (non-overlapping), yaw uniform",
+        ),
+        TaskSpec(
+            name="square_d1",
+            title="Square D1",
+            instruction="put the square nut onto the square peg",
+            horizon=300,
+            relevant_prefixes=("SquareNut_", "peg1"),
+            keepout_bodies=("SquareNut_main", "peg1"),
+            env_factory=_square_env,
+            expert_factory=_square_expert,
+            exclude_distractors=("SquareNutObject", "RoundNutObject"),
+            init_distribution="square nut x in [-0.20, -0.06], y in [0.05, 0.25] m from the table centre, yaw uniform; peg fixed",
+        ),
+    )
+}
+
+
+class UnknownTaskError(KeyError):
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def get_task(name: str) -> TaskSpec:
+    key = name.strip().lower().replace("-", "_").replace(" ", "_")
+    if key not in TASKS:
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(TASKS)}")
+    return TASKS[key]
+
+
+def measured_expert_success() -> dict[str, dict]:
+    """The scripted experts' success rates measured by ``afp sim tasks --measure`` (shipped with afp)."""
+    path = resources.files("afp") / "assets" / "sim_expert_success.json"
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, OSError, json.JSONDecodeError):
+        return {}
