@@ -107,7 +107,7 @@ def build_toy_dataset(root: str | Path, spec: ToySpec = ToySpec(), repo_id: str 
     rng = np.random.default_rng(spec.seed)
     with_feats = spec.masks in ("feature", "both")
     ds = LeRobotDataset.create(repo_id, fps=spec.fps, features=features(spec.size, with_feats), root=root,
-                               use_videos=False, image_writer_threads=0)
+                               use_videos=False, image_writer_threads=0, video_backend="pyav")
     store = MaskStore(root / "afp_masks", create=True) if spec.masks in ("store", "both") else None
     for ep in range(spec.episodes):
         agent = rng.uniform(0.15, 0.85, 2)
@@ -138,7 +138,7 @@ def build_toy_dataset(root: str | Path, spec: ToySpec = ToySpec(), repo_id: str 
     return root
 
 
-def toy_angle_summary(spec: ToySpec) -> str:
+def toy_summary(spec: ToySpec) -> str:
     """One line describing the toy dataset for logs."""
     return (f"toy reach: {spec.episodes} episodes x {spec.frames} frames, 2 cameras {spec.size}px, "
             f"distractor p={spec.distractor_prob}, seed {spec.seed}, masks={spec.masks}, "

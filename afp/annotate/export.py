@@ -140,7 +140,7 @@ def export_episode(
                     Image.fromarray(to_u8(a[i]), mode="L").save(tmp / "layers" / name / fname)
             (tmp / "task_description.txt").write_text(instruction.strip() + "\n", encoding="utf-8")
             meta = dict(metadata)
-            meta.update({"scenario": scen, "episode": epi, "n_frames": n_frames, "layers": list(arrays),
+            meta.update({"scenario": scen, "episode": epi, "n_frames": n_frames, "layer_folders": list(arrays),
                          "alpha_encoding": "8-bit PNG, value/255; merged = max over layers"})
             (tmp / "annotation.json").write_text(json.dumps(meta, indent=2, default=str), encoding="utf-8")
             _fsync_tree(tmp)

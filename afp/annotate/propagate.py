@@ -315,7 +315,8 @@ class MatAnyonePropagator:
                 "the matanyone backend needs MatAnyone installed by you (it is not an afp dependency: its licence "
                 "is non-commercial); install it from its repository, then pass --matanyone-checkpoint PATH")
         if not checkpoint:
-            raise PropagationError("the matanyone backend needs --matanyone-checkpoint PATH (a local model file or folder)")
+            raise PropagationError("the matanyone backend needs --matanyone-checkpoint PATH "
+                                   "(a local model file or folder)")
         from matanyone import InferenceCore  # type: ignore[import-not-found]
 
         self.core = InferenceCore(str(checkpoint))
@@ -332,7 +333,8 @@ class MatAnyonePropagator:
                 Image.fromarray(f).save(fdir / f"{i:05d}.png")
             mpath = Path(tmp) / "mask.png"
             Image.fromarray(((mask > 0.5) * 255).astype(np.uint8)).save(mpath)
-            _, alpha_path = self.core.process_video(input_path=str(fdir), mask_path=str(mpath), output_path=str(Path(tmp) / "out"))
+            _, alpha_path = self.core.process_video(input_path=str(fdir), mask_path=str(mpath),
+                                                    output_path=str(Path(tmp) / "out"))
             cap = cv2.VideoCapture(str(alpha_path))
             out = []
             while True:
@@ -372,7 +374,8 @@ def register_propagator(name: str, factory: PropagatorFactory) -> None:
 
 
 register_propagator("flow", lambda segmenter, checkpoint=None, **_: FlowPropagator(segmenter))
-register_propagator("flow-farneback", lambda segmenter, checkpoint=None, **_: FlowPropagator(segmenter, method="farneback", name="flow-farneback"))
+register_propagator("flow-farneback", lambda segmenter, checkpoint=None, **_: FlowPropagator(
+    segmenter, method="farneback", name="flow-farneback"))
 register_propagator("sam2-video", lambda segmenter, checkpoint=None, **_: Sam2VideoPropagator(checkpoint))
 register_propagator("matanyone", lambda segmenter, checkpoint=None, **_: MatAnyonePropagator(checkpoint))
 

@@ -62,15 +62,19 @@ def _disk(labels: np.ndarray, x: float, y: float, r: int, value: int) -> None:
 def seed_labels(
     shape: tuple[int, int], points: Sequence[Point], prior: np.ndarray | None = None, *, scale: float = 1.0,
     seed_radius: int | None = None, prior_core: float = 0.9, prior_margin: float | None = None,
-    seeds: np.ndarray | None = None,
+    seeds: np.ndarray | None = None, image_lab: np.ndarray | None = None, border_background: bool = True,
 ) -> np.ndarray:
     """Seed image for seeded segmenters: 0 unknown, 1 object, 2 background, at ``shape`` (already scaled).
 
     Why each rule: clicks become small disks (one pixel is too weak a seed); a prior alpha (a warped
     mask, or the propagated mask of a frame being corrected) gives object seeds in its eroded core and
     background seeds far outside it, leaving a band around the edge for the image to decide; without any
-    negative click or prior the frame border is background, because objects rarely fill the border and a
-    single positive click otherwise labels everything. User clicks always win over prior-derived seeds.
+    prior the frame border is background (``border_background``; without it, and no negative click, a
+    single positive click would label everything), except near positive clicks, so an object that enters
+    from the border (a robot arm) is kept by clicking on it near the border. On a frame with a prior, a
+    negative click also removes the prior's object seeds whose colour (``image_lab``) is close to the
+    colour under the click: one click takes back a leak instead of a single pixel. User clicks always win
+    over prior-derived seeds.
     """
     from scipy import ndimage
 
@@ -86,11 +90,19 @@ def seed_labels(
             inside = ndimage.distance_transform_edt(fg)
             outside = ndimage.distance_transform_edt(~fg)
             core = (prior > prior_core) & (inside > max(1.5, 0.25 * min(float(inside.max()), margin)))
+            if image_lab is not None and neg:
+                core &= ~_similar_to_clicks(image_lab, neg, r)
+                # What is left of a removed leak is speckle: keep only substantial pieces of the core.
+                comp, n = ndimage.label(core)
+                if n > 1:
+                    areas = np.bincount(comp.ravel())[1:]
+                    keep = np.flatnonzero(areas >= 0.2 * areas.max()) + 1
+                    core = np.isin(comp, keep)
             labels[core] = 1
             labels[outside > margin] = 2
         else:
             labels[:] = 2 if not pos else 0
-    if not neg and prior is None:
+    if prior is None and (border_background or not neg):
         border = max(1, r)
         labels[:border, :] = 2
         labels[-border:, :] = 2
@@ -111,6 +123,20 @@ def seed_labels(
     for x, y in pos:
         _disk(labels, x, y, r, 1)
     return labels
+
+
+def _similar_to_clicks(lab: np.ndarray, clicks: Sequence[tuple[float, float]], r: int) -> np.ndarray:
+    """Pixels whose Lab colour is within the local colour spread of any clicked patch (at least 10 dE)."""
+    h, w = lab.shape[:2]
+    out = np.zeros((h, w), bool)
+    for x, y in clicks:
+        xi, yi = int(np.clip(x, 0, w - 1)), int(np.clip(y, 0, h - 1))
+        rr = max(2, 2 * r)
+        patch = lab[max(yi - rr, 0):yi + rr + 1, max(xi - rr, 0):xi + rr + 1].reshape(-1, 3)
+        mean = patch.mean(0)
+        tol = max(10.0, 2.5 * float(np.sqrt(((patch - mean) ** 2).sum(1).mean())))
+        out |= np.sqrt(((lab - mean) ** 2).sum(-1)) < tol
+    return out
 
 
 def _resize(arr: np.ndarray, hw: tuple[int, int], *, nearest: bool = False) -> np.ndarray:
@@ -174,12 +200,12 @@ class RandomWalkerSegmenter:
         small = _resize(image, (sh, sw))
         small_prior = None if prior is None else _resize(prior.astype(np.float32), (sh, sw))
         small_seeds = None if seeds is None else _resize(seeds.astype(np.uint8), (sh, sw), nearest=True)
-        labels = seed_labels((sh, sw), points, small_prior, scale=s, seeds=small_seeds)
+        lab = rgb2lab(small).astype(np.float64)
+        labels = seed_labels((sh, sw), points, small_prior, scale=s, seeds=small_seeds, image_lab=lab)
         if not (labels == 1).any():
             return np.zeros(hw, np.float32)
         if not (labels == 2).any():
             return np.ones(hw, np.float32)
-        lab = rgb2lab(small).astype(np.float64)
         with warnings.catch_warnings():  # "probability range outside [0, 1]" by ~tol: clipped below
             warnings.simplefilter("ignore", UserWarning)
             prob = random_walker(lab, labels, beta=self.beta, mode="bf", channel_axis=-1,
@@ -209,7 +235,8 @@ class GrabCutSegmenter:
         small = np.ascontiguousarray(_resize(image, (sh, sw))[..., ::-1])  # OpenCV wants BGR
         small_prior = None if prior is None else _resize(prior.astype(np.float32), (sh, sw))
         small_seeds = None if seeds is None else _resize(seeds.astype(np.uint8), (sh, sw), nearest=True)
-        seeds = seed_labels((sh, sw), points, small_prior, scale=s, seeds=small_seeds)
+        lab = cv2.cvtColor(np.ascontiguousarray(small[..., ::-1]).astype(np.float32) / 255.0, cv2.COLOR_BGR2Lab)
+        seeds = seed_labels((sh, sw), points, small_prior, scale=s, seeds=small_seeds, image_lab=lab)
         mask = np.full((sh, sw), cv2.GC_PR_BGD, np.uint8)
         if small_prior is not None:
             mask[small_prior > 0.5] = cv2.GC_PR_FGD
@@ -241,7 +268,8 @@ def _local_checkpoint(path: str | os.PathLike[str] | None, what: str) -> Path:
     if not p.exists():
         raise SegmenterError(f"{what} checkpoint {p} does not exist")
     if p.is_dir() and not (p / "config.json").exists():
-        raise SegmenterError(f"{what} checkpoint folder {p} has no config.json (expected a transformers save_pretrained folder)")
+        raise SegmenterError(f"{what} checkpoint folder {p} has no config.json "
+                             "(expected a transformers save_pretrained folder)")
     return p
 
 
@@ -282,7 +310,8 @@ class Sam2Segmenter:
         inputs = self.processor(images=image, input_points=pts, input_labels=labs, return_tensors="pt").to(self.device)
         with torch.no_grad():
             out = self.model(**inputs, multimask_output=False)
-        logits = self.processor.post_process_masks(out.pred_masks.cpu(), inputs["original_sizes"].cpu(), binarize=False)[0]
+        logits = self.processor.post_process_masks(out.pred_masks.cpu(), inputs["original_sizes"].cpu(),
+                                                   binarize=False)[0]
         alpha = torch.sigmoid(logits.float()).reshape(-1, *hw)[0].numpy()
         return np.clip(alpha, 0.0, 1.0).astype(np.float32)
 

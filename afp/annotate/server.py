@@ -17,7 +17,6 @@ import time
 import traceback
 import uuid
 from dataclasses import dataclass, field
-from http import HTTPStatus
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any, Callable
@@ -134,10 +133,17 @@ def _hex_rgb(color: str) -> tuple[int, int, int]:
 
 
 def overlay_rgba(session: Session, frame: int) -> np.ndarray:
-    """Visible layers coloured and stacked: RGBA with alpha = 0.6 * mask (the page draws it over the frame)."""
+    """Visible layers coloured and stacked (alpha = 0.5 * mask), each outlined where it crosses 0.5.
+
+    The outline keeps a mask visible when its colour happens to match the object's own colour.
+    """
+    from scipy import ndimage
+
     h, w = session.source.size
     rgb = np.zeros((h, w, 3), np.float32)
     acc = np.zeros((h, w), np.float32)
+    edge_any = np.zeros((h, w), bool)
+    edge_rgb = np.zeros((h, w, 3), np.float32)
     for layer in session.state()["doc"]["layers"]:
         if not layer["visible"]:
             continue
@@ -145,9 +151,15 @@ def overlay_rgba(session: Session, frame: int) -> np.ndarray:
         col = np.array(_hex_rgb(layer["color"]), np.float32)
         rgb = rgb * (1 - m[..., None]) + col * m[..., None]
         acc = np.maximum(acc, m)
+        inside = m > 0.5
+        edge = inside & ~ndimage.binary_erosion(inside, border_value=0)
+        edge_rgb[edge] = col
+        edge_any |= edge
     out = np.zeros((h, w, 4), np.uint8)
     out[..., :3] = np.clip(rgb, 0, 255).astype(np.uint8)
-    out[..., 3] = np.clip(acc * 0.6 * 255 + 0.5, 0, 255).astype(np.uint8)
+    out[..., 3] = np.clip(acc * 0.5 * 255 + 0.5, 0, 255).astype(np.uint8)
+    out[edge_any, :3] = edge_rgb[edge_any].astype(np.uint8)
+    out[edge_any, 3] = 235
     return out
 
 

@@ -3,8 +3,8 @@
 The *document* (layers, points per frame and layer, instruction) is small JSON: it is what undo/redo
 snapshots and what is autosaved after every change, atomically, to ``<out>/.afp_sessions/<scenario>/
 <episode>/session.json``; propagated alphas and the priors of correction key frames go beside it in
-``arrays.npz``. Reopening the same source with the same output folder restores all of it. Key-frame
-alphas are not stored: they are recomputed from the points (deterministic) and cached.
+``propagated.npz`` and ``priors.npz``. Reopening the same source with the same output folder restores
+all of it. Key-frame alphas are not stored: they are recomputed from the points (deterministic), cached.
 
 A *key frame* of a layer is a frame where that layer has at least one point. A point added on a frame
 that already has a propagated mask makes a correction key frame: the propagated mask becomes its prior,
@@ -32,7 +32,8 @@ from afp.annotate.propagate import KeyFrame, Propagator
 from afp.annotate.segment import Segmenter
 from afp.annotate.sources import FrameSource
 
-PALETTE = ["#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#bfef45", "#fabed4", "#469990"]
+# Saturated colours that stay visible over typical scenes; cyan first (rarer in scenes than red or green).
+PALETTE = ["#00e5ff", "#ffe119", "#f032e6", "#3cb44b", "#f58231", "#4363d8", "#e6194b", "#bfef45", "#911eb4", "#fabed4"]
 MAX_UNDO = 200
 MAX_POINTS_PER_FRAME = 200
 MAX_LAYERS = 32
@@ -105,15 +106,12 @@ class Session:
                 f"autosaved session {path} was made for {fp.get('n_frames')} frames of {fp.get('size')}, but this "
                 f"source has {mine['n_frames']} frames of {mine['size']}; use another --out or --episode name")
         self.doc = data["doc"]
-        arrays = self.session_dir / "arrays.npz"
-        if arrays.exists():
-            with np.load(arrays) as z:
-                for k in z.files:
-                    if k.startswith("prop/"):
-                        self.propagated[k[5:]] = z[k]
-                    elif k.startswith("prior/"):
-                        self.priors[k[6:]] = z[k]
-            self.propagated_from = data.get("propagated_from")
+        for name, target in (("propagated.npz", self.propagated), ("priors.npz", self.priors)):
+            path = self.session_dir / name
+            if path.exists():
+                with np.load(path) as z:
+                    target.update({k: z[k] for k in z.files})
+        self.propagated_from = data.get("propagated_from") if self.propagated else None
         return True
 
     def _autosave_doc(self) -> None:
@@ -123,14 +121,14 @@ class Session:
                 "propagated_from": self.propagated_from, "backends": self.backends(), "updated": time.time()}
         atomic_write_bytes(self.session_dir / "session.json", json.dumps(data, indent=1).encode())
 
-    def _autosave_arrays(self) -> None:
+    def _autosave_arrays(self, which: str = "propagated") -> None:
+        """``propagated.npz`` (after a propagation) or ``priors.npz`` (when a correction key frame starts)."""
         if not self.autosave:
             return
+        arrays = self.propagated if which == "propagated" else self.priors
         buf = io.BytesIO()
-        arrays = {f"prop/{k}": v.astype(np.float16) for k, v in self.propagated.items()}
-        arrays.update({f"prior/{k}": v.astype(np.float16) for k, v in self.priors.items()})
-        np.savez_compressed(buf, **arrays)
-        atomic_write_bytes(self.session_dir / "arrays.npz", buf.getvalue())
+        np.savez_compressed(buf, **{k: v.astype(np.float16) for k, v in arrays.items()})
+        atomic_write_bytes(self.session_dir / f"{which}.npz", buf.getvalue())
 
     # -- undo / redo ----------------------------------------------------------------------------------
     def _commit(self, mutate: Callable[[dict], None]) -> None:
@@ -249,11 +247,13 @@ class Session:
             if len(existing) >= MAX_POINTS_PER_FRAME:
                 raise SessionError(f"at most {MAX_POINTS_PER_FRAME} points per frame and layer")
             key = f"{frame}:{layer_id}"
-            if not existing and layer_id in self.propagated and key not in self.priors:
+            if not existing and layer_id in self.propagated:
                 # A correction on a propagated frame starts from what propagation gave there.
                 self.priors[key] = self.propagated[layer_id][frame].astype(np.float16)
-            elif not existing:
-                self.priors.pop(key, None)
+                self._autosave_arrays("priors")
+            elif not existing and key in self.priors:
+                self.priors.pop(key)
+                self._autosave_arrays("priors")
             self._commit(lambda d: d["points"].setdefault(str(frame), {}).setdefault(layer_id, []).append(
                 [round(x, 2), round(y, 2), int(label)]))
 
@@ -415,7 +415,8 @@ class Session:
         with self.lock:
             return {
                 "doc": copy.deepcopy(self.doc), "n_frames": self.source.n_frames, "size": list(self.source.size),
-                "scenario": self.scenario, "episode": self.episode, "source": self.source.describe() | {"name": self.source.name},
+                "scenario": self.scenario, "episode": self.episode,
+                "source": self.source.describe() | {"name": self.source.name},
                 "key_frames": self.key_frames(), "propagated": bool(self.propagated),
                 "propagation_stale": self.propagation_stale(), "can_undo": bool(self.undo_stack),
                 "can_redo": bool(self.redo_stack), "backends": self.backends(), "restored": self.restored,

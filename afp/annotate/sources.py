@@ -98,7 +98,8 @@ class FolderSource:
             raise SourceError(f"{len(bad)} unreadable frame(s) in {folder}: {shown}")
         if len(sizes) > 1:
             parts = ", ".join(f"{w}x{h} ({len(n)} frames, e.g. {n[0]})" for (h, w), n in sizes.items())
-            raise SourceError(f"frames in {folder} have mixed resolutions: {parts}; all frames of an episode must be one size")
+            raise SourceError(f"frames in {folder} have mixed resolutions: {parts}; "
+                              "all frames of an episode must be one size")
         return cls(root=folder, name=folder.name, files=files, _size=next(iter(sizes)))
 
     @property
@@ -206,7 +207,8 @@ class LeRobotInfo:
         cams = sorted(k for k, v in feats.items() if isinstance(v, dict) and v.get("dtype") in ("image", "video"))
         if not cams:
             raise SourceError(f"LeRobot dataset {root} has no image or video features to annotate")
-        return cls(root=root, cameras=cams, n_episodes=int(info.get("total_episodes", 0)), fps=float(info.get("fps", 0)))
+        return cls(root=root, cameras=cams, n_episodes=int(info.get("total_episodes", 0)),
+                   fps=float(info.get("fps", 0)))
 
 
 def open_lerobot(root: str | Path, episode: int, camera: str) -> ArraySource:

@@ -92,12 +92,14 @@ def write_frames(episode: SyntheticEpisode, folder: str | Path) -> list[Path]:
     return paths
 
 
-def prompt_points(mask: np.ndarray, *, n_pos: int = 1, n_neg: int = 3, seed: int = 0) -> list[tuple[float, float, int]]:
+def prompt_points(mask: np.ndarray, *, n_pos: int = 1, n_neg: int = 3, seed: int = 0,
+                  min_piece: float = 0.05) -> list[tuple[float, float, int]]:
     """Points a script places from a ground-truth mask: positives deep inside, negatives far outside.
 
-    Positive points are the pixels farthest from the mask edge (what an annotator clicks: the middle);
-    negatives are random pixels at least a few pixels away from the object. Returns ``(x, y, label)``
-    with label 1 positive, 0 negative, in pixel coordinates of the mask.
+    Positive points are the pixels farthest from the mask edge (what an annotator clicks: the middle),
+    ``n_pos`` of them in each visible piece of the object that holds at least ``min_piece`` of its area
+    (an occluder can cut an object in two; an annotator clicks both halves). Negatives are random pixels
+    well away from the object. Returns ``(x, y, label)``, label 1 positive and 0 negative, in pixels.
     """
     from scipy import ndimage
 
@@ -105,19 +107,59 @@ def prompt_points(mask: np.ndarray, *, n_pos: int = 1, n_neg: int = 3, seed: int
     if not fg.any():
         raise ValueError("the ground-truth mask is empty: nothing to place positive points on")
     rng = np.random.default_rng(seed)
-    inside = ndimage.distance_transform_edt(fg)
+    pieces, n = ndimage.label(fg)
+    areas = np.bincount(pieces.ravel())[1:]
     pts: list[tuple[float, float, int]] = []
-    work = inside.copy()
-    for _ in range(n_pos):
-        y, x = np.unravel_index(int(np.argmax(work)), work.shape)
-        if work[y, x] <= 0:
-            break
-        pts.append((float(x) + 0.5, float(y) + 0.5, 1))
-        yy, xx = np.ogrid[: work.shape[0], : work.shape[1]]
-        work[(yy - y) ** 2 + (xx - x) ** 2 < (0.5 * inside[y, x] + 1) ** 2] = 0
+    for k in np.argsort(-areas):
+        if areas[k] < min_piece * areas.sum():
+            continue
+        piece = pieces == k + 1
+        inside = ndimage.distance_transform_edt(piece)
+        work = inside.copy()
+        for _ in range(n_pos):
+            y, x = np.unravel_index(int(np.argmax(work)), work.shape)
+            if work[y, x] <= 0:
+                break
+            pts.append((float(x) + 0.5, float(y) + 0.5, 1))
+            yy, xx = np.ogrid[: work.shape[0], : work.shape[1]]
+            work[(yy - y) ** 2 + (xx - x) ** 2 < (0.5 * inside[y, x] + 1) ** 2] = 0
     outside = ndimage.distance_transform_edt(~fg)
     far = np.argwhere(outside > max(4.0, 0.08 * min(mask.shape)))
     if len(far) and n_neg:
         for y, x in far[rng.choice(len(far), size=min(n_neg, len(far)), replace=False)]:
             pts.append((float(x) + 0.5, float(y) + 0.5, 0))
     return pts
+
+
+def corrective_clicks(segment, image: np.ndarray, mask: np.ndarray, points: list[tuple[float, float, int]],
+                      n_clicks: int = 2, min_error: float = 0.02) -> tuple[list[tuple[float, float, int]], np.ndarray]:
+    """Simulate an annotator fixing a key frame: click the middle of the largest wrong region, repeat.
+
+    The usual protocol of interactive-segmentation benchmarks: a negative click on the largest region
+    wrongly included, or a positive one on the largest region missed, at its pixel farthest from the
+    region's edge; stop after ``n_clicks`` or when the largest error is below ``min_error`` of the object
+    area. ``segment(image, points) -> alpha``. Returns the points and the last alpha.
+    """
+    from scipy import ndimage
+
+    pts = list(points)
+    alpha = segment(image, pts)
+    fg = mask > 0.5
+    for _ in range(n_clicks):
+        pred = alpha > 0.5
+        best = None
+        for wrong, label in ((pred & ~fg, 0), (~pred & fg, 1)):
+            regions, n = ndimage.label(wrong)
+            if not n:
+                continue
+            areas = np.bincount(regions.ravel())[1:]
+            k = int(np.argmax(areas))
+            if best is None or areas[k] > best[0]:
+                best = (int(areas[k]), regions == k + 1, label)
+        if best is None or best[0] < min_error * max(int(fg.sum()), 1):
+            break
+        depth = ndimage.distance_transform_edt(best[1])
+        y, x = np.unravel_index(int(np.argmax(depth)), depth.shape)
+        pts.append((float(x) + 0.5, float(y) + 0.5, best[2]))
+        alpha = segment(image, pts)
+    return pts, alpha

@@ -16,21 +16,33 @@ app = typer.Typer(
 )
 
 
+Opt = typer.Option
+
+
 @app.callback(invoke_without_command=True)
 def annotate(
     source: Annotated[Path, typer.Argument(help="A folder of frames, a video file, or a LeRobot dataset root.")],
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default: <SOURCE's parent>/afp_annotations).")] = None,
-    port: Annotated[int, typer.Option(help="Port to listen on (0 picks a free one).")] = 8765,
-    host: Annotated[str, typer.Option(help="Address to bind. Anything but 127.0.0.1/localhost exposes your data to the network.")] = "127.0.0.1",
-    segmenter: Annotated[str, typer.Option(help="Key-frame backend: random-walker (no weights), grabcut, sam2.")] = "random-walker",
-    propagator: Annotated[str, typer.Option(help="Propagation backend: flow (no weights), flow-farneback, sam2-video, matanyone.")] = "flow",
-    sam2_checkpoint: Annotated[Optional[Path], typer.Option(help="Local SAM 2 folder (transformers save_pretrained) for sam2 / sam2-video.")] = None,
-    matanyone_checkpoint: Annotated[Optional[Path], typer.Option(help="Local MatAnyone checkpoint (MatAnyone installed by you).")] = None,
-    scenario: Annotated[Optional[str], typer.Option(help="Scenario folder name in the output (default: SOURCE's parent name).")] = None,
-    episode: Annotated[Optional[str], typer.Option(help="Episode folder name in the output (default: SOURCE's name).")] = None,
-    mask_store: Annotated[Optional[Path], typer.Option(help="Also allow saving into this afp mask store (LeRobot sources default to <dataset>/afp_masks).")] = None,
-    camera: Annotated[str, typer.Option(help="Camera short name used in the mask store for frame folders and videos.")] = "main",
-    episode_index: Annotated[int, typer.Option(help="Episode index used in the mask store for frame folders and videos.")] = 0,
+    out: Annotated[Optional[Path], Opt("--out", "-o",
+                                       help="Output folder (default: <SOURCE's parent>/afp_annotations).")] = None,
+    port: Annotated[int, Opt(help="Port to listen on (0 picks a free one).")] = 8765,
+    host: Annotated[str, Opt(help="Address to bind. Anything but 127.0.0.1 exposes your data to the network.")] = (
+        "127.0.0.1"),
+    segmenter: Annotated[str, Opt(help="Key-frame backend: random-walker (no weights), grabcut, sam2.")] = (
+        "random-walker"),
+    propagator: Annotated[str, Opt(help="Propagation backend: flow (no weights), flow-farneback, sam2-video, "
+                                        "matanyone.")] = "flow",
+    sam2_checkpoint: Annotated[Optional[Path], Opt(help="Local SAM 2 folder (transformers save_pretrained) for "
+                                                        "sam2 / sam2-video.")] = None,
+    matanyone_checkpoint: Annotated[Optional[Path], Opt(help="Local MatAnyone checkpoint (MatAnyone installed by "
+                                                             "you).")] = None,
+    scenario: Annotated[Optional[str], Opt(help="Scenario folder name in the output (default: SOURCE's parent "
+                                                "name).")] = None,
+    episode: Annotated[Optional[str], Opt(help="Episode folder name in the output (default: SOURCE's name).")] = None,
+    mask_store: Annotated[Optional[Path], Opt(help="Also allow saving into this afp mask store (LeRobot sources "
+                                                   "default to <dataset>/afp_masks).")] = None,
+    camera: Annotated[str, Opt(help="Camera short name used in the mask store for frame folders and videos.")] = "main",
+    episode_index: Annotated[int, Opt(help="Episode index used in the mask store for frame folders and "
+                                           "videos.")] = 0,
 ) -> None:
     """Start the server and print its URL; Ctrl+C stops it (work is autosaved as you go)."""
     from afp.annotate.launch import LaunchOptions, create_app
@@ -59,7 +71,8 @@ def annotate(
         typer.echo(f"error: cannot listen on {host}:{port}: {e.strerror or e} (try --port 0)", err=True)
         raise typer.Exit(1)
     if host not in ("127.0.0.1", "localhost", "::1"):
-        typer.echo(f"warning: listening on {host}: anyone who can reach this machine can read these frames and masks", err=True)
+        typer.echo(f"warning: listening on {host}: anyone who can reach this machine can read these frames and masks",
+                   err=True)
     if web.error:
         typer.echo(f"note: the source cannot be annotated as it is: {web.error}", err=True)
     typer.echo(f"afp annotate: {url_of(server)}  (output: {web.out_dir})")

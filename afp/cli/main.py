@@ -20,6 +20,7 @@ app = typer.Typer(
 SUBCOMMANDS: list[tuple[str, str]] = [
     ("adapters", "adapters"),
     ("finetune", "finetune"),
+    ("toydata", "toydata"),
     ("masker", "masker"),
     ("masks", "masks"),
     ("sim", "sim"),

@@ -14,6 +14,11 @@ app = typer.Typer(
 )
 
 
+@app.callback()
+def _group() -> None:
+    """Train AFP's task-conditioned mask predictor (a group, so more commands can join ``train``)."""
+
+
 @app.command("train")
 def train_cmd(
     data: Annotated[Optional[str], typer.Option("--data", "-d", help="Paper-layout folder or LeRobot v3 dataset with masks.")] = None,
@@ -42,7 +47,7 @@ def train_cmd(
     from afp.masker.sources import DataSourceError
     from afp.masker.text import TextEncoderError
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)
     saved = out / "config.yaml" if (resume and out is not None and config is None) else None
     if resume and out is None:
         console.print("[red]error: --resume needs --out (the run folder to continue)[/red]")

@@ -41,7 +41,7 @@ def predict_cmd(
     from afp.masker.sources import DataSourceError
     from afp.masker.text import TextEncoderError
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)
     try:
         result = predict_dataset(model, dataset, out, cameras=camera, episodes=episode, batch_size=batch_size,
                                  short_side=short_side, device=device, overwrite=overwrite,
@@ -75,7 +75,7 @@ def show_cmd(
     from afp.masker.overlay import show_episode
     from afp.masker.sources import DataSourceError
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)
     target = out or Path(f"masks_episode_{episode:06d}.png")
     try:
         paths = show_episode(store, dataset, episode, target, n=frames, gif=gif)

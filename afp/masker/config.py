@@ -132,6 +132,9 @@ class TrainConfig(BaseModel):
     val_every: int = Field(1, ge=1, description="validate every N epochs")
     save_every: int = Field(1, ge=1, description="checkpoint every N epochs")
     log_every: int = Field(10, ge=1, description="log training loss every N steps")
+    bn_recalibration_batches: int = Field(
+        16, ge=0, description="before validating and saving, recompute BatchNorm running stats over this many batches"
+    )
     device: str = "cpu"
     num_threads: int | None = None
     progress: bool = True

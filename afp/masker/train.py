@@ -18,7 +18,7 @@ import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable, Iterator
 
 import torch
 import yaml
@@ -111,6 +111,41 @@ def evaluate(model: AFPMasker, windows: ValWindows, text: CachedTextEncoder, def
     return out
 
 
+@torch.no_grad()
+def recalibrate_batchnorm(model: torch.nn.Module, batches: Iterable[dict], device: str | torch.device = "cpu") -> int:
+    """Recompute every BatchNorm's running statistics as a plain average over ``batches`` ("precise BN").
+
+    Running averages with momentum lag behind weights that move quickly (small data, high learning
+    rate); evaluation then sees stale statistics and scores far below the training fit. Recomputing
+    them with the final weights removes that gap. Parameters and the torch RNG are left untouched.
+    Returns the number of batches used.
+    """
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    if not bns:
+        return 0
+    rng = torch.get_rng_state()
+    was_training = model.training
+    momenta = [bn.momentum for bn in bns]
+    saved = [(bn.running_mean.clone(), bn.running_var.clone(), bn.num_batches_tracked.clone()) for bn in bns]
+    for bn in bns:
+        bn.reset_running_stats()
+        bn.momentum = None  # cumulative average
+    model.train()
+    n = 0
+    for batch in batches:
+        model(batch["frames"].to(device), batch["emb"].to(device), batch["has_text"].to(device))
+        n += 1
+    for bn, mom, (mean, var, count) in zip(bns, momenta, saved):
+        bn.momentum = mom
+        if n == 0:
+            bn.running_mean.copy_(mean)
+            bn.running_var.copy_(var)
+            bn.num_batches_tracked.copy_(count)
+    model.train(was_training)
+    torch.set_rng_state(rng)
+    return n
+
+
 def plot_curves(log_path: Path, out_png: Path) -> None:
     """Training loss per step and validation Soft-IoU / MAE per epoch."""
     import matplotlib
@@ -129,13 +164,15 @@ def plot_curves(log_path: Path, out_png: Path) -> None:
         axes[0].set_yscale("log")
     axes[0].set_xlabel("step")
     axes[0].set_title("training loss")
-    axes[0].legend(fontsize=8)
+    if tr:
+        axes[0].legend(fontsize=8)
     if va:
         axes[1].plot([r["step"] for r in va], [r["soft_iou"] for r in va], "o-", label="Soft-IoU")
         axes[1].plot([r["step"] for r in va], [r["mae"] for r in va], "s-", label="MAE")
     axes[1].set_xlabel("step")
     axes[1].set_title("validation")
-    axes[1].legend(fontsize=8)
+    if va:
+        axes[1].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)
     plt.close(fig)
@@ -225,7 +262,25 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
     history: list[dict[str, Any]] = []
     stop = cfg.max_steps is not None and step >= cfg.max_steps
 
+    def calibration_batches() -> Iterator[dict]:
+        """Training clips drawn with their own seed key, so data order and resume are unaffected."""
+        order = epoch_order(len(clips), cfg.seed + 7919, step)
+        for b in range(min(cfg.bn_recalibration_batches, n_batches)):
+            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+            batch = collate([clips.get(i, -1 - step) for i in idx], mcfg.default_prompt)
+            batch["emb"] = text.encode(batch["prompts"])
+            yield batch
+
+    calibrated_at = -1
+
+    def calibrate() -> None:
+        nonlocal calibrated_at
+        if cfg.bn_recalibration_batches > 0 and calibrated_at != step:
+            recalibrate_batchnorm(model, calibration_batches(), cfg.device)
+            calibrated_at = step
+
     def checkpoint() -> Path:
+        calibrate()
         extra = {"train": cfg.model_dump(), "step": step, "epoch": epoch, "weights_source": model.weights_source,
                  "text_encoder": text.name, "val": last_val}
         state = {"epoch": epoch, "batch": batch_pos, "step": step, "python_rng": random.getstate()}
@@ -272,6 +327,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
                 epoch += 1
                 batch_pos = 0
             if windows is not None and (stop or (epoch_done and epoch % cfg.val_every == 0)):
+                calibrate()
                 vtask = prog.add_task("validate", total=len(windows), info="")
                 last_val = evaluate(model, windows, text, mcfg.default_prompt, cfg.device,
                                     progress=lambda: prog.advance(vtask))

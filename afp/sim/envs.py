@@ -67,6 +67,10 @@ class AfpSceneMixin:
     def afp_distractor_names(self) -> list[str]:
         return [d.name for d in self._afp_distractors]
 
+    @property
+    def afp_distractor_classes(self) -> list[str]:
+        return [s.cls for s in self._afp_built_plan.items] if self._afp_built_plan else []
+
     # -- robosuite hooks ------------------------------------------------------------------------------
     def _load_model(self) -> None:
         super()._load_model()
@@ -178,3 +182,94 @@ def stack_three_class() -> type:
             return bool(a_on_b and c_on_a and released)
 
     return StackThree
+
+
+def socket_object(name: str, outer_half: float, floor_half_height: float, wall_half: float, wall_half_height: float, rgba, density: float):
+    """A square block with a square socket on top (floor plate + four walls), from MuJoCo boxes."""
+    import_robosuite()
+    from robosuite.models.objects import CompositeObject
+
+    total_h = floor_half_height + wall_half_height
+    floor_z = -total_h + floor_half_height
+    wall_z = -total_h + 2 * floor_half_height + wall_half_height
+    c = outer_half - wall_half
+    sizes = [[outer_half, outer_half, floor_half_height]]
+    locs = [[0.0, 0.0, floor_z]]
+    for sx, sy, size in (
+        (c, 0.0, [wall_half, outer_half, wall_half_height]),
+        (-c, 0.0, [wall_half, outer_half, wall_half_height]),
+        (0.0, c, [outer_half - 2 * wall_half, wall_half, wall_half_height]),
+        (0.0, -c, [outer_half - 2 * wall_half, wall_half, wall_half_height]),
+    ):
+        sizes.append(size)
+        locs.append([sx, sy, wall_z])
+    return CompositeObject(
+        name=name, total_size=[outer_half, outer_half, total_h], geom_types=["box"] * 5, geom_sizes=sizes,
+        geom_locations=locs, locations_relative_to_center=True, obj_types="all", rgba=list(rgba), density=density,
+        geom_frictions=[(1.0, 0.005, 0.0001)] * 5,
+    )  # fmt: skip
+
+
+# Three Piece Assembly geometry (metres, half sizes). Clearances: piece1 in the base 6 mm a side, piece2 in piece1 5 mm.
+ASSEMBLY = {
+    "base": dict(outer_half=0.045, floor_half_height=0.005, wall_half=0.005, wall_half_height=0.015),
+    "piece1": dict(outer_half=0.029, floor_half_height=0.012, wall_half=0.004, wall_half_height=0.008),
+    "piece2_half": (0.016, 0.016, 0.015),
+}
+
+
+@lru_cache(maxsize=None)
+def three_piece_assembly_class() -> type:
+    """Three Piece Assembly: put piece 1 into the base's socket, then piece 2 into piece 1's socket.
+
+    Our own scene from primitives (MimicGen's is not usable here): a heavy base with a square socket,
+    a block with a smaller socket on top, and a small block; all three placed at random (D1-style).
+    """
+    import_robosuite()
+    from robosuite.environments.manipulation.stack import Stack
+    from robosuite.models.arenas import TableArena
+    from robosuite.models.objects import BoxObject
+    from robosuite.models.tasks import ManipulationTask
+
+    class ThreePieceAssembly(Stack):
+        def _load_model(self) -> None:
+            super(Stack, self)._load_model()
+            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
+            self.robots[0].robot_model.set_base_xpos(xpos)
+            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
+            arena.set_origin([0, 0, 0])
+            self.base = socket_object("assembly_base", rgba=(0.35, 0.35, 0.4, 1), density=3000.0, **ASSEMBLY["base"])
+            self.piece1 = socket_object("piece1", rgba=(0.9, 0.55, 0.1, 1), density=300.0, **ASSEMBLY["piece1"])
+            h = ASSEMBLY["piece2_half"]
+            self.piece2 = BoxObject(name="piece2", size_min=list(h), size_max=list(h), rgba=[0.2, 0.5, 0.9, 1], density=300.0)
+            objects = [self.base, self.piece1, self.piece2]
+            if self.placement_initializer is not None:
+                self.placement_initializer.reset()
+                self.placement_initializer.add_objects(objects)
+            else:
+                self.placement_initializer = uniform_sampler("ObjectSampler", objects, [-0.12, 0.12], [-0.14, 0.14], self.table_offset)
+            self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=objects)
+
+        def _setup_references(self) -> None:
+            super(Stack, self)._setup_references()
+            self.part_body_ids = {o.name: self.sim.model.body_name2id(o.root_body) for o in (self.base, self.piece1, self.piece2)}
+
+        def _setup_observables(self):
+            return super(Stack, self)._setup_observables()
+
+        def visualize(self, vis_settings):
+            super(Stack, self).visualize(vis_settings=vis_settings)
+
+        def reward(self, action=None) -> float:
+            return float(self._check_success())
+
+        def _check_success(self) -> bool:
+            pos = {k: self.sim.data.body_xpos[i] for k, i in self.part_body_ids.items()}
+            b, p1, p2 = pos["assembly_base"], pos["piece1"], pos["piece2"]
+            in_base = np.linalg.norm(p1[:2] - b[:2]) < 0.012 and b[2] < p1[2] < b[2] + 0.02
+            in_p1 = np.linalg.norm(p2[:2] - p1[:2]) < 0.01 and p1[2] < p2[2] < p1[2] + 0.028
+            gripper = self.robots[0].gripper["right"]
+            released = not self._check_grasp(gripper=gripper, object_geoms=self.piece2) and not self._check_grasp(gripper=gripper, object_geoms=self.piece1)
+            return bool(in_base and in_p1 and released)
+
+    return ThreePieceAssembly

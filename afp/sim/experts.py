@@ -60,6 +60,12 @@ class Sim:
         return yaw_of(self.data.site_xmat[self.eef_site])
 
     @property
+    def finger_axis_yaw(self) -> float:
+        """Yaw of the line the two fingers close along (the Panda's is not the eef site's x axis)."""
+        d = self.body_pos("gripper0_right_leftfinger") - self.body_pos("gripper0_right_rightfinger")
+        return float(np.arctan2(d[1], d[0]))
+
+    @property
     def eef_rot(self) -> np.ndarray:
         return self.data.site_xmat[self.eef_site].reshape(3, 3).copy()
 
@@ -101,17 +107,21 @@ class Phase:
     max_steps: int = 80
     speed: float = 0.5  # max fraction of the controller's step size
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    verify: Callable[[Sim], bool] | None = None  # checked when the phase ends; False -> go back
+    retry_from: int = 0  # phase index to go back to (counted within this machine)
 
 
 class PhaseMachine:
     """Runs phases in order; :meth:`act` returns the next action, :attr:`done` when the last ends."""
 
-    def __init__(self, phases: list[Phase], gain: float = 8.0, rot_gain: float = 2.0) -> None:
+    def __init__(self, phases: list[Phase], gain: float = 8.0, rot_gain: float = 2.0, max_retries: int = 2) -> None:
         if not phases:
             raise ValueError("a phase machine needs at least one phase")
         self.phases = phases
         self.gain, self.rot_gain = gain, rot_gain
         self.index = 0
+        self.retries = 0
+        self.max_retries = max_retries
         self._steps = 0
         self._held = 0
         self._anchor: np.ndarray | None = None
@@ -153,8 +163,12 @@ class PhaseMachine:
         if reached:
             self._held += 1
         if (reached and self._held > p.hold) or self._steps >= p.max_steps:
-            self.index += 1
             self._steps = self._held = 0
+            if p.verify is not None and not p.verify(sim) and self.retries < self.max_retries:
+                self.retries += 1
+                self.index = p.retry_from
+            else:
+                self.index += 1
         return action
 
 
@@ -178,15 +192,54 @@ def pick_and_place(
     lift: float = 0.12,
     release_above: float = 0.0,
     close_steps: int = 10,
+    first_index: int = 0,
 ) -> list[Phase]:
-    """Phases for one pick-and-place: above, descend, close, lift, move over goal, lower, open, retreat."""
+    """Phases for one pick-and-place: above, descend, close, lift, move over goal, lower, open, retreat.
+
+    ``first_index`` is where these phases start in the machine: a lift that did not bring the object up
+    (a missed grasp) goes back to this pick's approach instead of carrying thin air.
+    """
+    start: dict[str, float] = {}
+
+    def remember(s: Sim) -> np.ndarray:
+        start["z"] = float(held_point(s)[2])
+        return grasp_point(s)
+
+    def lifted(s: Sim) -> bool:
+        return float(held_point(s)[2]) > start.get("z", -np.inf) + 0.5 * lift
+
     return [
         Phase("approach", above(grasp_point, approach), OPEN, yaw=grasp_yaw, tol=0.015, max_steps=80),
-        Phase("descend", grasp_point, OPEN, tol=0.01, max_steps=40, speed=0.3),
+        Phase("descend", remember, OPEN, tol=0.01, max_steps=40, speed=0.3),
         Phase("grasp", None, CLOSE, hold=close_steps, tol=0.03, max_steps=close_steps + 5),
-        Phase("lift", None, CLOSE, offset=(0.0, 0.0, lift), tol=0.02, max_steps=60),
+        Phase("lift", None, CLOSE, offset=(0.0, 0.0, lift), tol=0.02, max_steps=60, verify=lifted, retry_from=first_index),
         Phase("transport", carry(held_point, above(goal, lift)), CLOSE, yaw=place_yaw, tol=0.01, max_steps=120),
         Phase("lower", carry(held_point, above(goal, release_above)), CLOSE, tol=0.006, max_steps=80, speed=0.25),
         Phase("release", None, OPEN, hold=8, tol=0.03, max_steps=15),
         Phase("retreat", None, OPEN, offset=(0.0, 0.0, 0.08), tol=0.02, max_steps=30),
     ]
+
+
+def box_grasp_yaw(box: str, neighbours: tuple[str, ...] = (), clearance: float = 0.15) -> Yaw:
+    """Eef yaw that puts the fingers across a box's faces, on the side away from nearby objects.
+
+    A box allows two finger axes (its face normals); if another object stands close along one of them
+    an open finger would land on it, so take the axis most perpendicular to the nearest neighbours.
+    """
+
+    def choose(s: Sim) -> float:
+        offset = s.finger_axis_yaw - s.eef_yaw
+        centre = s.body_pos(box)
+        near = [s.body_pos(n) - centre for n in neighbours]
+        near = [d for d in near if np.linalg.norm(d[:2]) < clearance]
+        best, best_key = None, None
+        for k in (0, 1):
+            finger = s.body_yaw(box) + k * np.pi / 2
+            eef = nearest_symmetric_yaw(finger - offset, s.eef_yaw, np.pi)
+            blocked = max((abs(np.cos(finger - np.arctan2(d[1], d[0]))) for d in near), default=0.0)
+            key = (round(blocked, 1), abs(wrap(eef - s.eef_yaw)))
+            if best_key is None or key < best_key:
+                best, best_key = eef, key
+        return float(best)
+
+    return choose

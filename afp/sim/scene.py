@@ -66,10 +66,20 @@ def scene_rng(seed: int, stream: int) -> np.random.Generator:
 
 
 def texture_library() -> list[str]:
-    import robosuite
+    """robosuite's texture images usable as a cube texture (MuJoCo needs a square image for that)."""
+    from PIL import Image
+
+    from afp.sim.backend import import_robosuite
+
+    robosuite = import_robosuite()
 
     root = Path(robosuite.__file__).parent / "models" / "assets" / "textures"
-    return sorted(str(p) for p in root.glob("*.png"))
+    out = []
+    for p in sorted(root.glob("*.png")):
+        with Image.open(p) as im:
+            if im.width == im.height:
+                out.append(str(p))
+    return out
 
 
 def plan_distractors(
@@ -104,6 +114,9 @@ def plan_distractors(
 
 def build_distractor(spec: DistractorSpec):
     """The robosuite object for ``spec``, its XML materials replaced by the random material."""
+    from afp.sim.backend import import_robosuite
+
+    import_robosuite()
     import robosuite.models.objects as objects
 
     obj = getattr(objects, spec.cls)(name=spec.name)
@@ -119,7 +132,11 @@ def build_distractor(spec: DistractorSpec):
     if spec.texture is not None:
         for tex in obj.asset.findall("texture"):
             if tex.get("file"):
+                # One image on all six faces: any PNG works (a grid layout would need matching sizes).
                 tex.set("file", spec.texture)
+                tex.set("type", "cube")
+                tex.attrib.pop("gridsize", None)
+                tex.attrib.pop("gridlayout", None)
     for geom in obj.worldbody.iter("geom"):
         if geom.get("group") == "1" and geom.get("material") is None:
             geom.set("rgba", rgba)

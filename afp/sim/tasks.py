@@ -78,6 +78,12 @@ def _stack_three_env():
     return stack_three_class(), _base_kwargs()
 
 
+def _three_piece_env():
+    from afp.sim.envs import three_piece_assembly_class
+
+    return three_piece_assembly_class(), _base_kwargs()
+
+
 def _square_env():
     from robosuite.environments.manipulation.nut_assembly import NutAssemblySquare
     from robosuite.utils.placement_samplers import SequentialCompositeSampler
@@ -114,12 +120,13 @@ def _lift_expert(sim):
     )
 
 
-def _place_on(top: str, bottom: str, half_top: float, half_bottom: float):
-    from afp.sim.experts import pick_and_place
+def _place_on(top: str, bottom: str, half_top: float, half_bottom: float, others: tuple[str, ...] = (), first_index: int = 0):
+    from afp.sim.experts import box_grasp_yaw, pick_and_place
 
     held = lambda s: s.body_pos(top)  # noqa: E731
     goal = lambda s: s.body_pos(bottom) + np.array([0.0, 0.0, half_top + half_bottom + 0.004])  # noqa: E731
-    return pick_and_place(held, held, goal, grasp_yaw=_cube_yaw(top), release_above=0.006)
+    yaw = box_grasp_yaw(top, others + (bottom,))
+    return pick_and_place(held, held, goal, grasp_yaw=yaw, release_above=0.006, first_index=first_index)
 
 
 def _stack_expert(sim):
@@ -131,9 +138,12 @@ def _stack_expert(sim):
 def _stack_three_expert(sim):
     from afp.sim.experts import PhaseMachine
 
-    return PhaseMachine(_place_on("cubeA_main", "cubeB_main", 0.02, 0.025) + _place_on("cubeC_main", "cubeA_main", 0.02, 0.02))
+    first = _place_on("cubeA_main", "cubeB_main", 0.02, 0.025, others=("cubeC_main",))
+    second = _place_on("cubeC_main", "cubeA_main", 0.02, 0.02, others=("cubeB_main",), first_index=len(first))
+    return PhaseMachine(first + second)
 
 
+PANDA_START_YAW = np.pi / 2  # eef yaw of robosuite's Panda at its home pose
 SQUARE_GRASP_YAW_OFFSET = np.pi / 2  # the Panda's fingers close across the nut's handle bar at this yaw
 
 
@@ -149,12 +159,37 @@ def _square_expert(sim):
         # Turn the held nut so its square hole lines up with the axis-aligned peg. The square is symmetric
         # under quarter turns; of those, skip the one that points the handle (and so the gripper) away
         # from the robot: with the eef 5 cm beyond the peg the Panda is at the edge of its reach.
+        # Of the other three, take the one that leaves the wrist closest to its start yaw (joint limits).
         nut = s.body_yaw("SquareNut_main")
-        options = [np.pi / 2, np.pi, -np.pi / 2]
-        best = min(options, key=lambda o: abs(wrap(o - nut)))
-        return s.eef_yaw + wrap(best - nut)
+        turns = [wrap(o - nut) for o in (np.pi / 2, np.pi, -np.pi / 2)]
+        best = min(turns, key=lambda d: abs(wrap(s.eef_yaw + d - PANDA_START_YAW)))
+        return s.eef_yaw + best
 
     return PhaseMachine(pick_and_place(handle, centre, peg_top, grasp_yaw=grasp_yaw, place_yaw=place_yaw, lift=0.08, release_above=0.0))
+
+
+def _insert_into(piece: str, holder: str, drop_z: float, others: tuple[str, ...], first_index: int = 0):
+    """Pick ``piece`` and release it, turned to the holder's yaw, ``drop_z`` above the holder's centre."""
+    from afp.sim.experts import box_grasp_yaw, nearest_symmetric_yaw, pick_and_place, wrap
+
+    held = lambda s: s.body_pos(piece)  # noqa: E731
+    goal = lambda s: s.body_pos(holder) + np.array([0.0, 0.0, drop_z])  # noqa: E731
+
+    def place_yaw(s):
+        p = s.body_yaw(piece)
+        return s.eef_yaw + wrap(nearest_symmetric_yaw(s.body_yaw(holder), p, np.pi / 2) - p)
+
+    return pick_and_place(held, held, goal, grasp_yaw=box_grasp_yaw(piece, others + (holder,)), place_yaw=place_yaw, lift=0.10, first_index=first_index)
+
+
+def _three_piece_expert(sim):
+    from afp.sim.experts import PhaseMachine
+
+    # piece1 (half height 0.02) leaves the fingers when its bottom clears the base's walls (top at +0.02)
+    first = _insert_into("piece1_root", "assembly_base_root", 0.02 + 0.02 + 0.006, ("piece2_main",))
+    # piece2 (half height 0.015) over piece1's walls (top at +0.02 from piece1's centre)
+    second = _insert_into("piece2_main", "piece1_root", 0.02 + 0.015 + 0.006, ("assembly_base_root",), first_index=len(first))
+    return PhaseMachine(first + second)
 
 
 # -- registry ------------------------------------------------------------------------------------------
@@ -195,10 +230,21 @@ TASKS: dict[str, TaskSpec] = {
             init_distribution="three cubes xy uniform in +-0.10 m (non-overlapping), yaw uniform",
         ),
         TaskSpec(
+            name="three_piece_assembly_d1",
+            title="Three Piece Assembly D1",
+            instruction="put the orange piece into the grey base, then the blue piece into the orange piece",
+            horizon=500,
+            relevant_prefixes=("assembly_base_", "piece1_", "piece2_"),
+            keepout_bodies=("assembly_base_root", "piece1_root", "piece2_main"),
+            env_factory=_three_piece_env,
+            expert_factory=_three_piece_expert,
+            init_distribution="base, piece 1 and piece 2 each xy uniform in x +-0.12, y +-0.14 m (non-overlapping), yaw uniform",
+        ),
+        TaskSpec(
             name="square_d1",
             title="Square D1",
             instruction="put the square nut onto the square peg",
-            horizon=300,
+            horizon=400,
             relevant_prefixes=("SquareNut_", "peg1"),
             keepout_bodies=("SquareNut_main", "peg1"),
             env_factory=_square_env,

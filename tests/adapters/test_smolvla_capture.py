@@ -73,7 +73,7 @@ def test_captured_abar_matches_reference_from_full_probabilities() -> None:
     assert out_err < 1e-5, f"reference probabilities do not reproduce the model's attention output ({out_err})"
     torch.manual_seed(1)
     out = adapter.forward(policy, batch)
-    diff = float((out.attention.double() - ref).abs().max())
+    diff = float((out.attention.detach().double() - ref).abs().max())
     print(f"smolvla a-bar max abs diff vs reference: {diff:.3e}")
     assert out.attention.shape == (3, 32) and out.layer_attention.shape == (4, 3, 32)
     assert diff < 1e-5

@@ -208,7 +208,7 @@ function toggleNegative(on) {
   ui.negative = on === undefined ? !ui.negative : on;
   const b = $("mode");
   b.classList.toggle("neg", ui.negative); b.classList.toggle("pos", !ui.negative);
-  b.textContent = ui.negative ? "− negative" : "＋ positive";
+  b.textContent = ui.negative ? "- negative" : "+ positive";
 }
 
 function onCanvasClick(e) {

@@ -1,0 +1,198 @@
+"""``afp sim``: the simulated ID/OOD benchmark (tasks, demonstrations, closed-loop evaluation)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(
+    name="sim",
+    help="Simulated ID/OOD benchmark on robosuite: tasks, scripted demonstrations with ground-truth masks, rollouts.",
+    no_args_is_help=True,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+TaskOpt = Annotated[str, typer.Option("--task", "-t", help="Task name (see `afp sim tasks`).")]
+SettingOpt = Annotated[str, typer.Option("--setting", help="id (training scenes) or ood (with distractors).")]
+SeedOpt = Annotated[int, typer.Option("--seed", help="First episode seed; episode i uses seed + i.")]
+
+
+def _fail(msg: str, code: int = 1) -> None:
+    from rich.console import Console
+
+    Console(stderr=True, soft_wrap=True).print(f"[bold red]error:[/] {msg}", highlight=False)
+    raise typer.Exit(code)
+
+
+def _task_or_exit(name: str):
+    from afp.sim.tasks import UnknownTaskError, get_task
+
+    try:
+        return get_task(name)
+    except UnknownTaskError as e:
+        _fail(str(e), 2)
+
+
+def _setting_or_exit(setting: str) -> str:
+    from afp.sim.scene import check_setting
+
+    try:
+        return check_setting(setting)
+    except ValueError as e:
+        _fail(str(e), 2)
+
+
+def _sim_errors():
+    from afp.extras import MissingExtraError
+    from afp.sim.backend import RenderingUnavailableError
+    from afp.sim.collect import CollectError
+    from afp.sim.evaluate import EvalError
+
+    return (MissingExtraError, RenderingUnavailableError, CollectError, EvalError)
+
+
+@app.command("tasks")
+def tasks_cmd(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    measure: Annotated[int, typer.Option("--measure", help="Re-measure each expert over N episodes per setting (slow).")] = 0,
+    task: Annotated[Optional[str], typer.Option("--task", "-t", help="Only this task (with --measure).")] = None,
+    seed: SeedOpt = 0,
+    write: Annotated[Optional[Path], typer.Option("--write", help="With --measure: save the results JSON here.")] = None,
+) -> None:
+    """List the benchmark tasks with cameras, horizon and the scripted expert's measured success."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from afp.sim.tasks import TASKS, measured_expert_success
+
+    names = list(TASKS) if task is None else [_task_or_exit(task).name]
+    results = measured_expert_success()
+    if measure > 0:
+        from afp.sim.measure import measure_expert
+
+        try:
+            for name in names:
+                results[name] = measure_expert(name, measure, seed)
+                Console(stderr=True).print(f"measured {name}: {results[name]}")
+        except _sim_errors() as e:
+            _fail(str(e))
+        if write is not None:
+            write.write_text(json.dumps(results, indent=2) + "\n")
+    rows = []
+    for name in names:
+        t = TASKS[name]
+        m = results.get(name, {})
+        rows.append({
+            "name": name, "title": t.title, "instruction": t.instruction, "cameras": list(t.cameras), "horizon": t.horizon,
+            "init_distribution": t.init_distribution, "expert": m or None,
+        })  # fmt: skip
+    if as_json:
+        typer.echo(json.dumps(rows, indent=2))
+        return
+    table = Table(title="afp sim tasks (expert success: successes/episodes, seeds from `seed`)")
+    for col in ("name", "title", "cameras", "horizon", "expert ID", "expert OOD"):
+        table.add_column(col)
+    for r in rows:
+        m = r["expert"] or {}
+        fmt = lambda s: f"{m[s]['successes']}/{m['episodes']}" if s in m else "not measured"  # noqa: E731
+        table.add_row(r["name"], r["title"], ",".join(r["cameras"]), str(r["horizon"]), fmt("id"), fmt("ood"))
+    Console().print(table)
+
+
+@app.command("collect")
+def collect_cmd(
+    task: TaskOpt,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to create (LeRobot v3 + afp_masks/).")],
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Successful episodes to keep.")] = 10,
+    setting: SettingOpt = "id",
+    cameras: Annotated[str, typer.Option("--cameras", help="Comma-separated camera names.")] = "agentview,robot0_eye_in_hand",
+    size: Annotated[int, typer.Option("--size", help="Square image size in pixels.")] = 128,
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Parallel simulation processes.")] = 1,
+    seed: SeedOpt = 0,
+    max_attempts: Annotated[Optional[int], typer.Option("--max-attempts", help="Seeds to try at most (default 3N+10).")] = None,
+    repo_id: Annotated[Optional[str], typer.Option("--repo-id", help="LeRobot repo id stored in the metadata.")] = None,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing --out folder.")] = False,
+) -> None:
+    """Scripted demonstrations -> LeRobot dataset (successes only) with ground-truth masks in OUT/afp_masks.
+
+    Re-running an interrupted command resumes: finished seeds are cached in OUT.partial/.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from afp.sim.collect import CollectConfig, collect
+
+    spec = _task_or_exit(task)
+    setting = _setting_or_exit(setting)
+    cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
+    config = CollectConfig(spec.name, episodes, setting, cams, size, seed, max_attempts)
+    try:
+        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn()) as bar:
+            job = bar.add_task(f"{spec.name} ({setting})", total=episodes, info="")
+
+            def on_attempt(s: int, ok: bool, kept: int, failed: int) -> None:
+                bar.update(job, completed=kept, info=f"failures {failed}, last seed {s}")
+
+            report = collect(config, out, workers=workers, repo_id=repo_id, overwrite=overwrite, on_attempt=on_attempt)
+    except _sim_errors() as e:
+        _fail(str(e))
+    typer.echo(
+        f"wrote {report.episodes} episodes ({report.frames} frames) to {report.out}; "
+        f"expert failures: {report.failures} of {len(report.attempted_seeds)} attempts; masks in {Path(report.out) / 'afp_masks'}"
+    )
+
+
+@app.command("eval")
+def eval_cmd(
+    policy: Annotated[Path, typer.Option("--policy", "-p", help="Folder written by a LeRobot policy's save_pretrained.")],
+    task: TaskOpt,
+    adapter: Annotated[str, typer.Option("--adapter", "-a", help="Policy family; LeRobot checkpoints load with LeRobot.")] = "lerobot",
+    setting: SettingOpt = "id",
+    episodes: Annotated[int, typer.Option("--episodes", "-n", help="Rollouts.")] = 10,
+    seed: SeedOpt = 1000,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Results folder (default runs/sim_eval/<task>_<setting>).")] = None,
+    horizon: Annotated[Optional[int], typer.Option("--horizon", help="Steps per rollout (default: the task's).")] = None,
+    device: Annotated[str, typer.Option("--device", help="torch device for the policy.")] = "cpu",
+) -> None:
+    """Closed-loop rollouts of a saved policy; success rate with a Wilson 95% interval, JSON + PNG strips."""
+    from rich.console import Console
+
+    from afp.sim.evaluate import evaluate, loader_for_adapter
+
+    spec = _task_or_exit(task)
+    setting = _setting_or_exit(setting)
+    out = out or Path("runs") / "sim_eval" / f"{spec.name}_{setting}"
+    console = Console()
+    try:
+        loaded = loader_for_adapter(adapter)(policy, device=device) if adapter else None
+        report = evaluate(
+            loaded, spec.name, setting, episodes, seed, out, policy_label=str(policy), adapter=adapter, horizon=horizon,
+            on_rollout=lambda r: console.print(f"episode {r.episode} seed {r.seed}: {'success' if r.success else 'fail'} ({r.steps} steps)"),
+        )  # fmt: skip
+    except _sim_errors() as e:
+        _fail(str(e))
+    lo, hi = report.wilson95
+    console.print(
+        f"[bold]{spec.name} {setting}[/]: success {report.successes}/{report.episodes} = {report.success_rate:.2f} "
+        f"(Wilson 95% [{lo:.2f}, {hi:.2f}]); results in {out / 'results.json'}"
+    )
+
+
+@app.command("render")
+def render_cmd(
+    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("docs/sim_tasks.png"),
+    seed: SeedOpt = 0,
+    camera: Annotated[str, typer.Option("--camera", help="Camera to show.")] = "agentview",
+    size: Annotated[int, typer.Option("--size", help="Pixels per view.")] = 256,
+) -> None:
+    """Render every registered task's scene, ID and OOD side by side, into one PNG."""
+    from afp.sim.gallery import task_gallery
+    from afp.sim.tasks import TASKS
+
+    try:
+        path = task_gallery(out, list(TASKS), seed=seed, camera=camera, size=size)
+    except _sim_errors() as e:
+        _fail(str(e))
+    typer.echo(f"wrote {path}")

@@ -1,0 +1,256 @@
+"""``afp sim collect``: scripted demonstrations as a LeRobot v3 dataset plus a ground-truth mask store.
+
+Pipeline per episode seed: build the seed's scene, run the expert with cameras off (recording states),
+and only if it succeeded replay the states to render RGB and relevance masks. Failed seeds are counted,
+not kept. Seeds are tried in order ``seed, seed+1, ...`` and the first ``episodes`` successes are kept,
+so the dataset does not depend on how many workers ran.
+
+Resumable: every attempted seed leaves a file in ``<out>.partial/`` (the rendered episode, or a small
+failure marker). Re-running the same command reuses them and only simulates the seeds still missing;
+the LeRobot dataset (``<out>``) and its mask store (``<out>/afp_masks``) are written at the end from that
+cache, which is then removed.
+
+Image storage: dtype ``"image"`` (lossless PNG inside the parquet files), not ``"video"``. At 128 px a
+frame is ~20 kB, demonstrations stay small, no video encoder is needed, and masks line up with frames
+bit-exactly (no codec blur at object edges, which matters for a mask-alignment loss).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import shutil
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator, Sequence
+
+import numpy as np
+
+from afp.sim.scene import check_setting
+from afp.sim.tasks import CONTROL_FREQ, TaskSpec, get_task
+
+CACHE_VERSION = 1
+
+
+class CollectError(RuntimeError):
+    """A user-facing problem with a collect request (bad output folder, mismatched cache, ...)."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    task: str
+    episodes: int
+    setting: str
+    cameras: tuple[str, ...]
+    size: int
+    seed: int = 0
+    max_attempts: int | None = None  # default: 3 x episodes + 10
+
+    def attempts(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 3 * self.episodes + 10
+
+    def cache_key(self) -> dict:
+        return {"version": CACHE_VERSION, "task": self.task, "setting": self.setting, "cameras": list(self.cameras), "size": self.size}
+
+
+@dataclass
+class CollectReport:
+    out: str
+    task: str
+    setting: str
+    episodes: int
+    frames: int
+    failures: int
+    attempted_seeds: list[int]
+    kept_seeds: list[int]
+    failed_seeds: list[int]
+    reused_from_cache: int
+    cameras: list[str]
+    size: int
+    instruction: str
+    extra: dict = field(default_factory=dict)
+
+
+def features_for(cameras: Sequence[str], size: int) -> dict:
+    from afp.sim.episode import ACTION_NAMES, STATE_NAMES
+
+    feats = {
+        f"observation.images.{c}": {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+        for c in cameras
+    }
+    feats["observation.state"] = {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)}
+    feats["action"] = {"dtype": "float32", "shape": (len(ACTION_NAMES),), "names": list(ACTION_NAMES)}
+    return feats
+
+
+# -- worker side ---------------------------------------------------------------------------------------
+_WORKER_ENV: dict[str, object] = {}
+
+
+def _cache_paths(cache: Path, seed: int) -> tuple[Path, Path]:
+    return cache / f"seed_{seed:07d}.npz", cache / f"seed_{seed:07d}.fail.json"
+
+
+def attempt_seed(cache: str, config: CollectConfig, seed: int) -> tuple[int, bool, bool]:
+    """Simulate (and on success render) one seed into the cache. Returns (seed, success, reused)."""
+    cache_dir = Path(cache)
+    ok_path, fail_path = _cache_paths(cache_dir, seed)
+    if ok_path.exists():
+        return seed, True, True
+    if fail_path.exists():
+        return seed, False, True
+    from afp.sim.episode import make_env, replay_frames, run_expert
+
+    task = get_task(config.task)
+    env = _WORKER_ENV.get(task.name)
+    if env is None:
+        env = _WORKER_ENV[task.name] = make_env(task)
+    rec = run_expert(env, task, seed, config.setting)
+    if not rec.success:
+        fail_path.write_text(json.dumps({"seed": seed, "steps": len(rec.actions), "last_phase": rec.phases[-1] if rec.phases else None}))
+        return seed, False, False
+    rgb, masks = replay_frames(env, rec, config.cameras, config.size, masks=True)
+    arrays = {"robot_states": rec.robot_states, "actions": rec.actions}
+    for c in config.cameras:
+        arrays[f"rgb__{c}"] = rgb[c]
+        arrays[f"mask__{c}"] = masks[c].astype(np.float16)
+    tmp = ok_path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(ok_path)
+    return seed, True, False
+
+
+def _attempt_star(args) -> tuple[int, bool, bool]:
+    return attempt_seed(*args)
+
+
+# -- main side -----------------------------------------------------------------------------------------
+def _prepare_cache(out: Path, config: CollectConfig) -> Path:
+    cache = out.with_name(out.name + ".partial")
+    cache.mkdir(parents=True, exist_ok=True)
+    key_path = cache / "config.json"
+    if key_path.exists():
+        known = json.loads(key_path.read_text())
+        if known != config.cache_key():
+            raise CollectError(
+                f"{cache} holds a partial collection for {known}, not {config.cache_key()}; "
+                "delete it or choose another --out"
+            )
+    else:
+        key_path.write_text(json.dumps(config.cache_key(), indent=2))
+    return cache
+
+
+def _iterate_attempts(cache: Path, config: CollectConfig, workers: int) -> Iterator[tuple[int, bool, bool]]:
+    seeds = [config.seed + k for k in range(config.attempts())]
+    jobs = ((str(cache), config, s) for s in seeds)
+    if workers <= 1:
+        for job in jobs:
+            yield _attempt_star(job)
+        return
+    ctx = mp.get_context("spawn")  # a fresh process per worker: no inherited GL or MuJoCo state
+    with ctx.Pool(workers) as pool:
+        yield from pool.imap(_attempt_star, jobs, chunksize=1)
+        pool.terminate()
+
+
+def collect(
+    config: CollectConfig,
+    out: str | Path,
+    *,
+    workers: int = 1,
+    repo_id: str | None = None,
+    overwrite: bool = False,
+    keep_cache: bool = False,
+    on_attempt: Callable[[int, bool, int, int], None] | None = None,
+) -> CollectReport:
+    """Collect ``config.episodes`` successful demonstrations into a LeRobot dataset at ``out``."""
+    setting = check_setting(config.setting)
+    task = get_task(config.task)
+    if config.episodes < 1:
+        raise CollectError(f"--episodes must be >= 1, got {config.episodes}")
+    if config.size < 16 or config.size > 1024:
+        raise CollectError(f"--size must be in 16..1024 pixels, got {config.size}")
+    if not config.cameras:
+        raise CollectError("--cameras is empty")
+    unknown = [c for c in config.cameras if c not in _known_cameras(task)]
+    if unknown:
+        raise CollectError(f"unknown camera(s) {unknown} for task {task.name}; known: {list(_known_cameras(task))}")
+    config = CollectConfig(task.name, config.episodes, setting, tuple(config.cameras), config.size, config.seed, config.max_attempts)
+    out = Path(out)
+    if out.exists():
+        if not overwrite:
+            raise CollectError(f"{out} already exists; pass --overwrite to replace it (a cached partial run in {out.name}.partial is kept)")
+        shutil.rmtree(out)
+    cache = _prepare_cache(out, config)
+
+    kept: list[int] = []
+    failed: list[int] = []
+    attempted: list[int] = []
+    reused = 0
+    for seed, ok, was_cached in _iterate_attempts(cache, config, workers):
+        attempted.append(seed)
+        reused += int(was_cached)
+        (kept if ok else failed).append(seed)
+        if on_attempt is not None:
+            on_attempt(seed, ok, len(kept), len(failed))
+        if len(kept) >= config.episodes:
+            break
+    if len(kept) < config.episodes:
+        raise CollectError(
+            f"only {len(kept)} of {config.episodes} episodes succeeded in {len(attempted)} attempts "
+            f"(seeds {config.seed}..{config.seed + len(attempted) - 1}); the expert fails too often on {task.name} "
+            f"({setting}). Raise --max-attempts; finished seeds stay cached in {cache}"
+        )
+    frames = _write_dataset(task, config, cache, kept, out, repo_id or f"afp-sim/{task.name}_{setting}")
+    report = CollectReport(
+        out=str(out), task=task.name, setting=setting, episodes=len(kept), frames=frames, failures=len(failed),
+        attempted_seeds=attempted, kept_seeds=kept, failed_seeds=failed, reused_from_cache=reused,
+        cameras=list(config.cameras), size=config.size, instruction=task.instruction,
+    )  # fmt: skip
+    (out / "afp_sim.json").write_text(json.dumps(asdict(report), indent=2))
+    if not keep_cache:
+        shutil.rmtree(cache, ignore_errors=True)
+    return report
+
+
+def _known_cameras(task: TaskSpec) -> tuple[str, ...]:
+    return tuple(dict.fromkeys(task.cameras + ("agentview", "robot0_eye_in_hand", "frontview", "birdview", "sideview")))
+
+
+def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: list[int], out: Path, repo_id: str) -> int:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from afp.mask_store import MaskStore
+
+    ds = LeRobotDataset.create(
+        repo_id=repo_id, fps=CONTROL_FREQ, features=features_for(config.cameras, config.size), root=out,
+        robot_type="panda", use_videos=False,
+    )  # fmt: skip
+    frames = 0
+    masks_per_episode: list[dict[str, np.ndarray]] = []
+    try:
+        for seed in seeds:
+            data = np.load(_cache_paths(cache, seed)[0])
+            n = len(data["actions"])
+            for t in range(n):
+                frame = {f"observation.images.{c}": data[f"rgb__{c}"][t] for c in config.cameras}
+                frame["observation.state"] = data["robot_states"][t].astype(np.float32)
+                frame["action"] = data["actions"][t].astype(np.float32)
+                frame["task"] = task.instruction
+                ds.add_frame(frame)
+            ds.save_episode()
+            masks_per_episode.append({c: data[f"mask__{c}"] for c in config.cameras})
+            frames += n
+    finally:
+        ds.finalize()
+    store = MaskStore(out / "afp_masks", create=True)
+    import torch
+
+    for ep, masks in enumerate(masks_per_episode):
+        store.write_episode(ep, {c: torch.from_numpy(m.astype(np.float32)) for c, m in masks.items()})
+    store.set_meta(
+        source="afp sim ground truth", task=task.name, setting=config.setting, episode_seeds=seeds,
+        relevant=list(task.mask_prefixes), soft_edges="gaussian blur, sigma = size/128 px",
+    )  # fmt: skip
+    return frames

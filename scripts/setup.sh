@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Set up afp in ./.venv from the package registries only: system packages (apt, when root), Python 3.12 venv,
+# afp with all extras, the example ACT plugin, and robosuite without its numpy<2 'mink' pin (see DESIGN.md).
+# Idempotent: a second run only checks. Usage: scripts/setup.sh [--dev]
+set -euo pipefail
+cd "$(dirname "$0")/.."
+DEV=0; [ "${1:-}" = "--dev" ] && DEV=1
+
+need_apt=()
+have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+have_lib libEGL.so.1 || need_apt+=(libegl1)
+have_lib libOSMesa.so || need_apt+=(libosmesa6)
+have_lib libGL.so.1 || need_apt+=(libgl1)
+if [ "$DEV" = 1 ] && ! command -v chromium >/dev/null 2>&1; then need_apt+=(chromium); fi
+if [ ${#need_apt[@]} -gt 0 ]; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    echo "[setup] apt-get install ${need_apt[*]}"
+    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need_apt[@]}" >/dev/null
+  else
+    echo "[setup] warning: missing system packages ${need_apt[*]} (install them with apt for rendering/browser tests)" >&2
+  fi
+fi
+
+PY=$(bash scripts/find-python.sh)
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv with $PY"
+  "$PY" -m venv .venv
+fi
+. .venv/bin/activate
+export PIP_DISABLE_PIP_VERSION_CHECK=1
+stamp=.venv/.afp-setup-$(cat pyproject.toml plugins/afp-adapter-act/pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
+if [ ! -f "$stamp" ]; then
+  echo "[setup] installing afp[all,dev] and the example ACT plugin (first run: a few minutes)"
+  python -m pip install -q --upgrade pip
+  python -m pip install -q -e ".[all,dev]" -e plugins/afp-adapter-act
+  # robosuite 1.5.2 pins mink==0.0.5 -> numpy<2, which clashes with lerobot's numpy>=2; robosuite runs on numpy 2.2
+  # without mink (only its optional whole-body IK uses it), so install it without dependencies.
+  python -m pip install -q --no-deps "robosuite==1.5.2"
+  rm -f .venv/.afp-setup-*
+  touch "$stamp"
+fi
+python -c "import afp, lerobot, robosuite" 2>/dev/null || { echo "[setup] import check failed" >&2; exit 1; }
+echo "[setup] ready: $(python --version), afp $(python -c 'import afp; print(afp.__version__)')"

@@ -1,0 +1,152 @@
+"""FastWAM adapter on LeRobot's real FastWAM classes, built offline at toy width."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from family_fixtures import one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
+
+from afp.grounding import afp_loss, pool_mask_to_grid
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def adapter():
+    from afp_adapters.fastwam import FastWAMAdapter
+
+    return FastWAMAdapter()
+
+
+@pytest.fixture(scope="module")
+def policy(adapter):
+    return adapter.build_policy(toy_meta(), {"tiny": True})
+
+
+@pytest.fixture(scope="module")
+def batch(adapter, policy):
+    return adapter.preprocess(policy, raw_batch(adapter, policy, (0, 5)))
+
+
+def test_token_grid_packs_cameras_side_by_side(adapter, policy):
+    grid = adapter.token_grid(policy)
+    top, wrist = grid.views
+    assert (top.camera, top.offset, top.rows, top.cols, top.row_stride) == ("observation.images.top", 0, 4, 4, 8)
+    assert (wrist.offset, wrist.rows, wrist.cols, wrist.row_stride) == (4, 4, 4, 8)
+    assert wrist.key_indices()[:6].tolist() == [4, 5, 6, 7, 12, 13]
+    assert sorted(grid.key_indices().tolist()) == list(range(32))  # exactly the first latent frame
+    assert adapter.query_rows(policy).tolist() == [64, 65, 66, 67]  # 2 latent frames x 32, then 4 actions
+
+
+def _record_joint_inputs(policy):
+    """Test-side recorder at the same hook point, installed before the adapter's (they nest)."""
+    seen = []
+    for layer in policy.model.mot.layers:
+        inner = layer._mixed_attention
+
+        def rec(q_cat, k_cat, v_cat, attention_mask, _inner=inner):
+            seen.append((q_cat, k_cat, attention_mask))
+            return _inner(q_cat=q_cat, k_cat=k_cat, v_cat=v_cat, attention_mask=attention_mask)
+
+        layer.__dict__["_mixed_attention"] = rec
+    return seen
+
+
+def test_probe_equals_full_softmax_rows_with_gradients(adapter, policy, batch):
+    seen = _record_joint_inputs(policy)
+    try:
+        torch.manual_seed(0)
+        out = adapter.forward(policy, batch)
+    finally:
+        for layer in policy.model.mot.layers:
+            layer.__dict__.pop("_mixed_attention", None)
+    heads = policy.model.mot.num_heads
+    rows, cols = adapter.query_rows(policy), adapter.token_grid(policy).key_indices()
+    assert len(seen) == len(policy.model.mot.layers) == out.layer_attention.shape[0]
+    refs = []
+    for q_cat, k_cat, mask in seen:
+        b, s, _ = q_cat.shape
+        q = q_cat.view(b, s, heads, -1).transpose(1, 2)
+        k = k_cat.view(b, s, heads, -1).transpose(1, 2)
+        scores = (q @ k.transpose(-1, -2)) / math.sqrt(q.shape[-1])
+        probs = torch.softmax(scores.masked_fill(~mask, float("-inf")), dim=-1)  # full [B, H, S, S]
+        refs.append(probs[:, :, rows][..., cols].mean(dim=(1, 2)))
+    ref = torch.stack(refs)
+    diff = (ref - out.layer_attention).abs().max().item()
+    assert diff < 1e-5, diff
+    w = pool_mask_to_grid({c: batch_mask for c, batch_mask in _masks(adapter, policy).items()}, out.grid)
+    params = [p for n, p in adapter.trainable_parameters(policy) if "blocks.action.self_attn.q" in n][:2]
+    g_probe = torch.autograd.grad(afp_loss(out.attention, w).loss, params, retain_graph=True)
+    g_ref = torch.autograd.grad(afp_loss(ref.mean(0), w).loss, params)
+    for a, b in zip(g_probe, g_ref):
+        assert (a - b).abs().max().item() < 1e-5 * max(1.0, b.abs().max().item())
+    assert sum(float(g.abs().sum()) for g in g_probe) > 0
+    # the action rows see only the first frame and the actions (FastWAM's MoT mask)
+    assert bool(seen[0][2][64, :32].all()) and not bool(seen[0][2][64, 32:64].any())
+
+
+def _masks(adapter, policy):
+    raw = raw_batch(adapter, policy, (0, 5))
+    return {c: raw["observation.afp_mask." + c.split(".")[-1]] for c in adapter.camera_keys(policy)}
+
+
+def test_capture_changes_nothing_and_leaves_nothing_behind(adapter, policy, batch):
+    torch.manual_seed(1)
+    with_cap = adapter.forward(policy, batch, capture=True).action_loss
+    torch.manual_seed(1)
+    without = adapter.forward(policy, batch, capture=False).action_loss
+    assert torch.equal(with_cap, without)
+    assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
+    with pytest.raises(RuntimeError, match="boom"):
+        with adapter.capture(policy):
+            assert all("_mixed_attention" in layer.__dict__ for layer in policy.model.mot.layers)
+            raise RuntimeError("boom")
+    assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
+
+
+def test_image_sizes_that_split_tokens_across_cameras_are_refused(adapter):
+    pol = adapter.build_policy(toy_meta(), {"tiny": True, "image_size": (128, 224)})
+    with pytest.raises(ValueError, match="multiple of 32 wide"):
+        adapter.token_grid(pol)
+
+
+def test_finetune_cli_losses_fall_and_policy_reloads(adapter, tmp_path):
+    from typer.testing import CliRunner
+
+    from afp.cli.main import app
+
+    out = tmp_path / "run"
+    args = ["finetune", "--adapter", "fastwam", "--dataset", str(toy_dataset()), "--masks", "feature",
+            "--output-dir", str(out), "--steps", "40", "--batch-size", "4", "--seed", "0", "--no-progress",
+            "--set", "policy.tiny=true", "--set", "afp.lam=2000", "--set", "optim.lr=0.003",
+            "--set", "optim.weight_decay=0", "--set", "log_every=10", "--set", "save_every=40"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    first, last = rows[0], rows[-1]
+    assert last["action_loss"] < first["action_loss"]
+    assert last["afp_loss"] < first["afp_loss"]
+    pol_dir = out / "policy"
+    assert (pol_dir / "model.safetensors").is_file() and (pol_dir / "config.json").is_file()
+    loaded = adapter.load_policy(str(pol_dir), toy_meta())
+    again = adapter.load_policy(str(pol_dir), toy_meta())
+    b = adapter.preprocess(loaded, raw_batch(adapter, loaded, (0, 5)))
+    torch.manual_seed(3)
+    la = adapter.forward(loaded, b)
+    torch.manual_seed(3)
+    lb = adapter.forward(again, b)
+    assert torch.equal(la.action_loss, lb.action_loss) and torch.equal(la.attention, lb.attention)
+    fresh = adapter.build_policy(toy_meta(), {"tiny": True})
+    trained_sd, fresh_sd = loaded.state_dict(), fresh.state_dict()
+    assert trained_sd.keys() == fresh_sd.keys()
+    assert any(not torch.equal(trained_sd[k], fresh_sd[k]) for k in trained_sd)
+
+
+def test_adapter_is_listed():
+    from afp.plugins import get_spec
+
+    spec = get_spec("fastwam")
+    assert spec.status == "ok" and spec.extra == "lerobot"

@@ -1,0 +1,49 @@
+"""End-to-end helper: ``afp finetune`` on the toy dataset with a tiny policy, then resume, then reload."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from typer.testing import CliRunner
+
+from vla_fixtures import toy_dataset
+
+
+def run_finetune(adapter: str, out: Path, steps: int, *, resume: bool = False, extra: list[str] = ()) -> Any:
+    from afp.cli.main import app
+
+    args = ["finetune", "--adapter", adapter, "--dataset", str(toy_dataset()), "--output-dir", str(out),
+            "--steps", str(steps), "--batch-size", "4", "--seed", "0", "--no-progress",
+            "--set", "policy.tiny=true", "--set", "afp.lam=1.0", "--set", "afp.mode=pcgrad",
+            "--set", "optim.lr=0.001", "--set", "log_every=5", "--set", "save_every=10"]
+    for e in extra:
+        args += ["--set", e]
+    if resume:
+        args.append("--resume")
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output[-4000:]
+    return result
+
+
+def read_log(out: Path) -> list[dict[str, Any]]:
+    return [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines() if l.strip()]
+
+
+def lerobot_action(policy_dir: Path, frame_index: int = 2) -> Any:
+    """Reload with LeRobot's own calls and answer select_action on one dataset frame."""
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = PreTrainedConfig.from_pretrained(str(policy_dir))
+    policy = get_policy_class(cfg.type).from_pretrained(str(policy_dir), config=cfg)
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(policy_dir))
+    frame = LeRobotDataset("local/toy", root=toy_dataset(), video_backend="pyav")[frame_index]
+    obs = {k: v for k, v in frame.items() if k.startswith("observation.") and "afp_mask" not in k}
+    obs["task"] = frame["task"]
+    policy.eval()
+    torch.manual_seed(0)
+    return policy, post(policy.select_action(pre(obs)))
