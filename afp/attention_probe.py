@@ -143,7 +143,8 @@ def probe_attention_rows(
     action tokens sit at different positions because prompts have different lengths). With
     ``rows_already_selected=True``, ``q`` already holds only those rows (``[B, H, R, d]``) and
     ``query_rows`` is only used to pick the mask rows (it may then be None when ``mask`` is None or has
-    a single query row). Computed in ``compute_dtype`` (float32 by default) for a stable softmax.
+    a single query row). A mask may be full-length (``[..., Lq, Lk]``, its rows are selected here) or
+    hold just the selected rows (``[..., R, Lk]``, e.g. from :func:`causal_row_mask`). Computed in ``compute_dtype`` (float32 by default) for a stable softmax.
     """
     b, h, lq, d, hk, lk = _check_qk(q, k)
     device = q.device
@@ -176,7 +177,8 @@ def probe_attention_rows(
     keep, bias = _keep_and_bias(mask)
     if keep is not None:
         m_rows = keep.shape[-2] if keep.dim() >= 2 else 1
-        if rows_already_selected and m_rows in (1, n_rows):
+        already = rows_already_selected and m_rows in (1, n_rows)
+        if already or (m_rows == n_rows and m_rows != lq):
             sel, mask_lq = None, m_rows  # the mask already holds the selected rows (or one broadcast row)
         else:
             if rows is None:

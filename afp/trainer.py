@@ -171,6 +171,9 @@ def finetune(
         StepBatches(dataset, batch_size=cfg.batch_size, seed=cfg.seed, first_step=start, last_step=cfg.steps),
         batch_size=None, shuffle=False, num_workers=cfg.num_workers,
         persistent_workers=False,
+        # Its own generator: creating the iterator draws a base seed, which must not consume the global RNG
+        # (dropout, VAE sampling) or a resumed run would diverge from an uninterrupted one.
+        generator=torch.Generator().manual_seed(cfg.seed),
     )
     result = FinetuneResult(out, start, None, projections=projections_total)
     window = _Window()

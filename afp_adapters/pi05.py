@@ -123,6 +123,17 @@ class PI05Adapter(LeRobotVLAAdapter):
         self._pending_spec = spec
         return tiny_pi05(spec) if spec is not None else contextlib.nullcontext()
 
+    def load_policy(self, path: str, dataset_meta: Any | None = None, **kwargs: Any) -> nn.Module:
+        """LeRobot's ``PI05Policy.from_pretrained`` (+ processors), then a check that weights really loaded.
+
+        lerobot 0.6.1's pi0.5 ``from_pretrained`` catches load errors, prints a warning and returns a randomly
+        initialised model; fine-tuning that by mistake would waste a run, so a local checkpoint is compared
+        with the loaded model on a few tensors and a mismatch raises.
+        """
+        policy = super().load_policy(path, dataset_meta, **kwargs)
+        verify_loaded_weights(policy, path)
+        return policy
+
     def save_policy(self, policy: nn.Module, path: str) -> None:
         super().save_policy(policy, path)
         spec = getattr(policy, "_afp_tiny_spec", None)
@@ -198,6 +209,37 @@ class PI05Adapter(LeRobotVLAAdapter):
                 "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
             })
         return d
+
+
+def verify_loaded_weights(policy: nn.Module, path: str, n_check: int = 4) -> None:
+    """Raise if a local ``model.safetensors`` does not match the loaded policy (silent random init)."""
+    from pathlib import Path
+
+    file = Path(path) / "model.safetensors"
+    if not file.exists():
+        return  # hub ids are resolved by LeRobot's cache; nothing local to compare
+    from safetensors import safe_open
+
+    state = policy.state_dict()
+
+    def name(k: str) -> str:
+        return k if k.startswith("model.") else f"model.{k}"
+
+    with safe_open(str(file), framework="pt") as f:
+        keys = [k for k in f.keys() if name(k) in state]
+        if not keys:
+            raise RuntimeError(f"{file} holds no tensors of this pi0.5 policy; LeRobot loaded nothing from it")
+        shapes = {k: tuple(f.get_slice(k).get_shape()) for k in keys}  # header only, no tensor reads
+        bad = [k for k in keys if shapes[k] != tuple(state[name(k)].shape)]
+        # Norms start as constants, so compare values on the largest (randomly initialised) tensors.
+        largest = sorted(keys, key=lambda k: -torch.Size(shapes[k]).numel())[:n_check]
+        bad += [k for k in largest if k not in bad and not torch.equal(f.get_tensor(k).to(state[name(k)].dtype),
+                                                                          state[name(k)].cpu())]
+    if bad:
+        raise RuntimeError(
+            f"pi0.5 weights from {path} were not loaded ({len(bad)} tensors differ, e.g. {bad[0]}); LeRobot's "
+            "from_pretrained printed the reason above (it returns a randomly initialised model on errors)"
+        )
 
 
 def _is_dir(path: str) -> bool:

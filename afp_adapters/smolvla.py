@@ -10,7 +10,9 @@ rows, ``get_attention_interface`` to read the probabilities); leaving the contex
 error, so nothing global is ever patched and other SmolVLA instances are untouched.
 
 The recording attention function computes exactly the eager function's operations (the loss is
-bit-identical, see the tests) and reduces the softmax output to ``[B, N_img]`` per layer at once.
+bit-identical, see the tests) and reduces the softmax output to ``[B, N_img]`` per layer at once, with
+slices and means only, so autograd keeps nothing beyond what the eager path keeps. lerobot 0.6.1's SmolVLA
+has no gradient checkpointing; records made inside a backward pass would be ignored anyway.
 
 Which layers count. a-bar averages the layers whose action-expert queries are *trained*: every layer
 index that has an expert layer (``num_expert_layers`` may make some ``None``) whose query or key

@@ -12,7 +12,7 @@ A "copy key frame" row (frame 0's mask repeated, no propagation) shows what prop
 
 Episodes:
   * default: synthetic episodes (a disk moving over a textured table, a moving distractor, an occluding
-    bar), seeds 0..N-1 — works anywhere, nothing to download;
+    bar; colours, sizes, paths and speeds drawn from the seed), seeds 0..N-1: nothing to download;
   * ``--dataset DIR --masks DIR/afp_masks``: a LeRobot dataset and a mask store with ground-truth masks
     (e.g. written by ``afp sim``), for ``--camera`` and ``--episodes``.
 
@@ -69,7 +69,7 @@ class Row:
 
 def synthetic_episodes(n: int, frames: int, size: tuple[int, int]) -> Iterator[Episode]:
     for seed in range(n):
-        ep = make_episode(frames, size, seed=seed)
+        ep = make_episode(frames, size, seed=seed, vary=True)
         yield Episode(f"synthetic-seed{seed}", ep.frames, ep.masks)
 
 
@@ -137,6 +137,8 @@ def run_backend(spec: str, episodes: list[Episode], checkpoint: str | None,
         row.frames += len(ep.frames)
         row.empty_gt_frames += empty
         row.episodes += 1
+        if not row.per_episode:
+            row.example = (ep, pred)  # type: ignore[attr-defined]
         row.per_episode.append({"episode": ep.name, "soft_iou": float(np.mean(s)), "iou": float(np.mean(h)),
                                 "min_iou": float(np.min(h)), "seconds": round(dt, 3), "frames": len(ep.frames)})
         progress(spec, 1)
@@ -146,9 +148,41 @@ def run_backend(spec: str, episodes: list[Episode], checkpoint: str | None,
     return row
 
 
+def contact_sheet(rows: list[Row], path: Path, n_cols: int = 6) -> None:
+    """PNG: for the first episode, frames across; rows = image, ground truth, then each backend's alpha."""
+    from PIL import Image, ImageDraw
+
+    examples = [(r.backend, getattr(r, "example", None)) for r in rows]
+    examples = [(b, e) for b, e in examples if e is not None]
+    if not examples:
+        return
+    ep = examples[0][1][0]
+    t_idx = np.linspace(0, len(ep.frames) - 1, n_cols).round().astype(int)
+    h, w = ep.masks.shape[1:]
+    label_w = 210
+    lines = [("image", [ep.frames[t] for t in t_idx]),
+             ("ground truth", [np.repeat((ep.masks[t] * 255).astype(np.uint8)[..., None], 3, -1) for t in t_idx])]
+    for backend, (_, pred) in examples:
+        lines.append((backend, [np.repeat((np.clip(pred[t], 0, 1) * 255).astype(np.uint8)[..., None], 3, -1)
+                                for t in t_idx]))
+    sheet = Image.new("RGB", (label_w + n_cols * (w + 4), 18 + len(lines) * (h + 4)), (24, 24, 28))
+    draw = ImageDraw.Draw(sheet)
+    for j, t in enumerate(t_idx):
+        draw.text((label_w + j * (w + 4) + 2, 3), f"frame {t}", fill=(220, 220, 220))
+    for i, (name, tiles) in enumerate(lines):
+        y = 18 + i * (h + 4)
+        draw.text((6, y + h // 2 - 6), name, fill=(230, 230, 230))
+        for j, tile in enumerate(tiles):
+            sheet.paste(Image.fromarray(tile), (label_w + j * (w + 4), y))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(path)
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--episodes", help="synthetic: how many (seeds 0..N-1, default 3); dataset: comma-separated indices (default all)")
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--episodes", help="synthetic: how many (seeds 0..N-1, default 3); "
+                                       "dataset: comma-separated indices (default all)")
     ap.add_argument("--frames", type=int, default=32, help="synthetic episode length")
     ap.add_argument("--size", default="96x128", help="synthetic frame size HxW")
     ap.add_argument("--dataset", type=Path, help="LeRobot dataset root (with --masks)")
@@ -161,6 +195,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="corrective clicks on frame 0 after the first prompt (largest error region, as annotators do)")
     ap.add_argument("--json", type=Path, help="also write the results here")
     ap.add_argument("--markdown", type=Path, help="also write the table as Markdown here")
+    ap.add_argument("--png", type=Path, help="also write a contact sheet (first episode: image, truth, each backend)")
     args = ap.parse_args(argv)
 
     from rich.console import Console
@@ -191,7 +226,8 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(run_backend(spec, episodes, args.sam2_checkpoint, lambda s, n: bar.advance(task, n),
                                     args.corrections))
     table = Table(title=f"afp annotate quality — {source}")
-    cols = ("backend (key frame + propagation)", "Soft-IoU", "IoU", "key-frame IoU", "s / frame", "scored frames", "note")
+    cols = ("backend (key frame + propagation)", "Soft-IoU", "IoU", "key-frame IoU", "s / frame", "scored frames",
+            "note")
     for col in cols:
         table.add_column(col, no_wrap=col != "note")
     for r in rows:
@@ -201,18 +237,23 @@ def main(argv: list[str] | None = None) -> int:
     import os
     import platform
 
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch threads {torch.get_num_threads()}"
+    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+               f"torch threads {torch.get_num_threads()}")
     console.print(f"machine: {machine}; points on frame 0: 1 positive per visible piece + 3 negatives (seed 0), "
                   f"then up to {args.corrections} corrective clicks")
+    if args.png:
+        contact_sheet(rows, args.png)
     if args.markdown:
         lines = [f"{source}; {machine}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
-        lines += [f"| {r.backend} | {r.soft_iou:.3f} | {r.iou:.3f} | {r.key_frame_iou:.3f} | {r.seconds_per_frame:.4f} | "
+        lines += [f"| {r.backend} | {r.soft_iou:.3f} | {r.iou:.3f} | {r.key_frame_iou:.3f} | "
+                  f"{r.seconds_per_frame:.4f} | "
                   f"{r.frames - r.empty_gt_frames} | {r.note} |" for r in rows]
         args.markdown.parent.mkdir(parents=True, exist_ok=True)
         args.markdown.write_text("\n".join(lines) + "\n")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"source": source, "machine": machine, "rows": [asdict(r) for r in rows]}, indent=2))
+        args.json.write_text(json.dumps({"source": source, "machine": machine,
+                                         "rows": [asdict(r) for r in rows]}, indent=2))
     return 0
 
 

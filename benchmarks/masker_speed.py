@@ -53,6 +53,26 @@ def _hook(mod, part, times, starts, key):
     return [mod.register_forward_pre_hook(pre), mod.register_forward_hook(post)]
 
 
+def gflops_per_frame(model: AFPMasker, size: int, t: int) -> dict[str, float]:
+    """Matmul/conv GFLOPs per frame of each top-level part (torch's FlopCounterMode; load-independent)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counter = FlopCounterMode(display=False, depth=3)
+    with torch.enable_grad(), counter:  # the counter's module tracker needs autograd nodes
+        model(torch.rand(1, t, 3, size, size), F.normalize(torch.randn(1, model.config.text_dim), dim=-1))
+    counts = counter.get_flop_counts()
+    out = {}
+    for part in PARTS:
+        key = f"AFPMasker.{part}"
+        if key in counts:
+            out[part] = sum(counts[key].values()) / 1e9 / t
+        else:  # a ModuleDict is never called itself: add up its children
+            kids = [k for k in counts if k.startswith(key + ".") and k.count(".") == key.count(".") + 1]
+            out[part] = sum(sum(counts[k].values()) for k in kids) / 1e9 / t
+    out["total"] = sum(counts.get("Global", {}).values()) / 1e9 / t
+    return out
+
+
 @torch.no_grad()
 def measure(name: str, batch: int, threads: int, size: int, t: int, repeats: int) -> dict:
     torch.set_num_threads(threads)
@@ -72,13 +92,14 @@ def measure(name: str, batch: int, threads: int, size: int, t: int, repeats: int
     for h in handles:
         h.remove()
     wall = statistics.median(walls)
+    flops = gflops_per_frame(model, size, t)
     parts = {k: sum(v) / repeats for k, v in times.items()}
     parts["rest (scores, upsample)"] = max(0.0, wall - sum(parts.values()))
     return {
         "preset": name, "batch": batch, "threads": threads, "size": size, "T": t,
         "params_without_text_encoder": count_parameters(model),
         "sec_per_pass_median": wall, "sec_per_pass_all": walls,
-        "frames_per_s": batch * t / wall, "parts_sec": parts,
+        "frames_per_s": batch * t / wall, "parts_sec": parts, "gflops_per_frame": flops,
     }
 
 
@@ -109,9 +130,12 @@ def main() -> None:
                       f"{r['sec_per_pass_median'] * 1000:.0f} ms per pass of {batch * args.frames} frames; "
                       f"load {r['load_avg_1min']:.2f})")
                 print(f"          per pass: {parts}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+                fl = r["gflops_per_frame"]
+                print(f"          GFLOPs per frame: {fl['total']:.2f} (" + ", ".join(f"{k} {fl[k]:.2f}" for k in PARTS) + ")",
+                      flush=True)
+                if args.json:  # after every result, so a long run that is stopped keeps what it measured
+                    with open(args.json, "w") as f:
+                        json.dump(results, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -17,18 +17,23 @@ from pathlib import Path
 import numpy as np
 
 
-def _steps_per_s(env, task, steps: int, seed: int, render=None) -> float:
+def _steps_per_s(env, task, steps: int, seed: int, render=None, setting: str = "ood") -> tuple[float, float]:
+    """(steps per wall-clock second, steps per CPU second of this process).
+
+    Both are reported because a shared machine's wall clock measures the neighbours too; CPU time
+    (all threads, so llvmpipe's render threads count) is what the simulation itself costs.
+    """
     from afp.sim.experts import Sim
 
-    env.afp_reset(seed, "ood")
+    env.afp_reset(seed, setting)
     sim = Sim(env)
     expert = task.expert_factory(sim)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(steps):
         env.step(expert.act(sim))
         if render is not None:
             render()
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.perf_counter() - t0), steps / (time.process_time() - c0)
 
 
 def main() -> None:
@@ -52,12 +57,15 @@ def main() -> None:
     cams = ("agentview", "robot0_eye_in_hand")
     env = make_env(task)
     res: dict[str, float] = {}
-    res["cameras_off_steps_per_s"] = _steps_per_s(env, task, args.steps, args.seed)
+    res["cameras_off_id_steps_per_s"], res["cameras_off_id_steps_per_cpu_s"] = _steps_per_s(env, task, args.steps, args.seed, setting="id")
+    res["cameras_off_steps_per_s"], res["cameras_off_steps_per_cpu_s"] = _steps_per_s(env, task, args.steps, args.seed)
 
     env.afp_reset(args.seed, "ood")
     renderer = SceneRenderer(env.sim.model._model, args.size, args.size)
     data = env.sim.data._data
-    res["rgb_2cam_steps_per_s"] = _steps_per_s(env, task, args.steps, args.seed, lambda: [renderer.render(data, c, segmentation=False) for c in cams])
+    res["rgb_2cam_steps_per_s"], res["rgb_2cam_steps_per_cpu_s"] = _steps_per_s(
+        env, task, args.steps, args.seed, lambda: [renderer.render(data, c, segmentation=False) for c in cams]
+    )
     lut = geom_relevance_lut(env.sim.model._model, task.mask_prefixes)
 
     def rgb_seg_mask():
@@ -65,30 +73,37 @@ def main() -> None:
             f = renderer.render(data, c, segmentation=True)
             soft_mask(f.geom, lut)
 
-    res["rgb_seg_mask_2cam_steps_per_s"] = _steps_per_s(env, task, args.steps, args.seed, rgb_seg_mask)
+    res["rgb_seg_mask_2cam_steps_per_s"], res["rgb_seg_mask_2cam_steps_per_cpu_s"] = _steps_per_s(env, task, args.steps, args.seed, rgb_seg_mask)
     renderer.close()
     env.close()
-    base = res["cameras_off_steps_per_s"]
-    res["rgb_2cam_ratio"] = res["rgb_2cam_steps_per_s"] / base
-    res["rgb_seg_mask_2cam_ratio"] = res["rgb_seg_mask_2cam_steps_per_s"] / base
+    base, cbase = res["cameras_off_steps_per_s"], res["cameras_off_steps_per_cpu_s"]
+    for k in ("rgb_2cam", "rgb_seg_mask_2cam"):
+        res[f"{k}_ratio"] = res[f"{k}_steps_per_s"] / base
+        res[f"{k}_cpu_ratio"] = res[f"{k}_steps_per_cpu_s"] / cbase
 
     tmp = Path(tempfile.mkdtemp(prefix="afp_sim_speed_"))
     try:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         rep = collect(CollectConfig(task.name, args.collect_episodes, "ood", cams, args.size, seed=args.seed), tmp / "ds", workers=args.workers)
-        dt = time.perf_counter() - t0
+        dt, dc = time.perf_counter() - t0, time.process_time() - c0
         res["collect_episodes_per_min"] = rep.episodes / dt * 60
         res["collect_frames_per_s"] = rep.frames / dt
+        if args.workers <= 1:  # with worker processes this process's CPU time is not the work done
+            res["collect_episodes_per_cpu_min"] = rep.episodes / dc * 60
         res["collect_failures"] = rep.failures
         res["collect_workers"] = args.workers
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"afp sim speed: task {task.name}, {args.size} px, OOD scene seed {args.seed}, {args.steps} steps per figure")
-    print(f"  cameras off                    {base:8.1f} steps/s")
-    print(f"  2 cameras RGB                  {res['rgb_2cam_steps_per_s']:8.1f} steps/s  ({res['rgb_2cam_ratio']:.2f}x cameras off)")
-    print(f"  2 cameras RGB + seg + masks    {res['rgb_seg_mask_2cam_steps_per_s']:8.1f} steps/s  ({res['rgb_seg_mask_2cam_ratio']:.2f}x cameras off)")
-    print(f"  collect (OOD, {args.workers} worker(s))      {res['collect_episodes_per_min']:8.2f} episodes/min ({res['collect_frames_per_s']:.1f} frames/s, incl. dataset writing)")
+    print(f"afp sim speed: task {task.name}, {args.size} px, scene seed {args.seed}, {args.steps} steps per figure (wall | per CPU second)")
+    print(f"  cameras off, ID                {res['cameras_off_id_steps_per_s']:8.1f} | {res['cameras_off_id_steps_per_cpu_s']:8.1f} steps/s")
+    print(f"  cameras off, OOD (baseline)    {base:8.1f} | {cbase:8.1f} steps/s")
+    for k, label in (("rgb_2cam", "2 cameras RGB (OOD)"), ("rgb_seg_mask_2cam", "2 cameras RGB + seg + masks")):
+        print(f"  {label:<30} {res[f'{k}_steps_per_s']:8.1f} | {res[f'{k}_steps_per_cpu_s']:8.1f} steps/s  "
+              f"({res[f'{k}_ratio']:.2f}x | {res[f'{k}_cpu_ratio']:.2f}x cameras off)")
+    cpu = f", {res['collect_episodes_per_cpu_min']:.2f} per CPU minute" if "collect_episodes_per_cpu_min" in res else ""
+    print(f"  collect (OOD, {args.workers} worker(s))      {res['collect_episodes_per_min']:8.2f} episodes/min{cpu} "
+          f"({res['collect_frames_per_s']:.1f} frames/s, incl. dataset writing; {res['collect_failures']} expert failures)")
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
 

@@ -75,8 +75,10 @@ class ColourModel:
     def fit(cls, image: np.ndarray, alpha: np.ndarray) -> "ColourModel":
         idx = _bins(image)
         w = alpha.reshape(-1).astype(np.float64)
-        fg = np.bincount(idx, weights=w, minlength=4096) + 1e-3
-        bg = np.bincount(idx, weights=1.0 - w, minlength=4096) + 1e-3
+        # One pseudo-pixel per bin (Laplace smoothing): a colour seen only in a few anti-aliased edge
+        # pixels of the object must not look like "surely object" where the background has it elsewhere.
+        fg = np.bincount(idx, weights=w, minlength=4096) + 1.0
+        bg = np.bincount(idx, weights=1.0 - w, minlength=4096) + 1.0
         return cls(fg / fg.sum(), bg / bg.sum())
 
     def object_probability(self, image: np.ndarray) -> np.ndarray:
@@ -84,6 +86,22 @@ class ColourModel:
         idx = _bins(image)
         pf, pb = self.fg[idx], self.bg[idx]
         return (pf / (pf + pb)).reshape(image.shape[:2]).astype(np.float32)
+
+
+def _centroid(alpha: np.ndarray) -> np.ndarray | None:
+    m = alpha > 0.5
+    if not m.any():
+        return None
+    ys, xs = np.nonzero(m)
+    return np.array([xs.mean(), ys.mean()])
+
+
+def _translate(alpha: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    import cv2
+
+    h, w = alpha.shape
+    mat = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    return cv2.warpAffine(alpha.astype(np.float32), mat, (w, h), flags=cv2.INTER_LINEAR, borderValue=0.0)
 
 
 def _bins(image: np.ndarray) -> np.ndarray:
@@ -100,6 +118,7 @@ class FlowPropagator:
     colour_gate: float = 0.35
     colour_sure: float = 0.9
     reach: float = 0.15
+    whole: float = 0.8  # a mask with less than this fraction of its usual area counts as occluded
     name: str = "flow"
     _flow: object = field(default=None, init=False, repr=False)
 
@@ -139,30 +158,39 @@ class FlowPropagator:
         return out
 
     def step(self, img_next: np.ndarray, gray_t: np.ndarray, gray_next: np.ndarray, alpha: np.ndarray,
-             points: Sequence[Point], colours: ColourModel) -> tuple[np.ndarray, list[Point]]:
-        """One frame forward (or backward: the caller passes frames in that order)."""
-        warped = self.warp(alpha, self.flow(gray_next, gray_t))
-        moved = self.move_points(points, self.flow(gray_t, gray_next))
+             points: Sequence[Point], colours: ColourModel,
+             search: np.ndarray | None = None) -> tuple[np.ndarray, list[Point]]:
+        """One frame forward (or backward: the caller passes frames in that order).
+
+        ``search``: extra area where object-coloured pixels become object seeds (where the object is
+        expected to re-appear after an occlusion).
+        """
         from scipy import ndimage
 
+        warped = self.warp(alpha, self.flow(gray_next, gray_t))
+        moved = self.move_points(points, self.flow(gray_t, gray_next))
         p_obj = colours.object_probability(img_next)
         gated = warped * (p_obj > self.colour_gate)
         # Object-coloured pixels close to where the object was are object seeds: this is how a part that
         # re-emerges from behind an occluder (no warped alpha there) is picked up again.
         seeds = None
+        near = np.zeros(alpha.shape, bool)
         if (warped > 0.5).any():
             reach = max(4.0, self.reach * min(alpha.shape))
             near = ndimage.distance_transform_edt(warped <= 0.5) < reach
-            sure = near & (p_obj > self.colour_sure)
-            sure = ndimage.binary_opening(sure, iterations=1)
-            seeds = np.where(sure, 1, 0).astype(np.uint8)
+        if search is not None:
+            near |= search
+        if near.any():
+            sure = ndimage.binary_opening(near & (p_obj > self.colour_sure), iterations=1)
+            if sure.any():
+                seeds = sure.astype(np.uint8)
         kept: list[Point] = []
         for x, y, lab in moved:
             xi, yi = int(x), int(y)
             if lab == 1 and (gated[yi, xi] < 0.5):
                 continue  # the point's object is no longer under it (occluded, or left the frame)
             kept.append((x, y, lab))
-        if not (gated > 0.5).any() and not any(l == 1 for *_, l in kept):
+        if not (gated > 0.5).any() and not any(l == 1 for *_, l in kept) and seeds is None:
             return np.zeros_like(alpha, dtype=np.float32), kept
         try:
             seg = self.segmenter.segment(img_next, kept, prior=gated, seeds=seeds)
@@ -172,17 +200,42 @@ class FlowPropagator:
 
     def run_chain(self, read_frame: FrameReader, start: int, stop: int, key: KeyFrame,
                   tick: Callable[[], None] | None = None) -> dict[int, np.ndarray]:
-        """Alphas for frames strictly between ``start`` and ``stop`` (exclusive), walking from ``start``."""
+        """Alphas for frames strictly between ``start`` and ``stop`` (exclusive), walking from ``start``.
+
+        Occlusion memory: while the mask is whole, its centroid velocity is tracked; once it shrinks
+        (hidden behind something) the last whole mask is moved on at that velocity, and object-coloured
+        pixels around that prediction seed the object again when it re-appears.
+        """
+        from scipy import ndimage
+
         out: dict[int, np.ndarray] = {}
         step = 1 if stop > start else -1
         img = read_frame(start)
         colours = ColourModel.fit(img, key.alpha)
         gray = _gray(img)
         alpha, points = key.alpha.astype(np.float32), list(key.points)
+        ref_area = float((alpha > 0.5).sum())
+        good, good_t, vel = alpha, start, np.zeros(2)
+        prev_c = _centroid(alpha)
         for t in range(start + step, stop, step):
             nxt = read_frame(t)
             g2 = _gray(nxt)
-            alpha, points = self.step(nxt, gray, g2, alpha, points, colours)
+            search = None
+            if ref_area > 0 and (alpha > 0.5).sum() < self.whole * ref_area:
+                shift = vel * abs(t - good_t)
+                ghost = _translate(good, shift) > 0.5
+                if ghost.any():
+                    grow = max(2, int(self.reach * min(alpha.shape) / 2))
+                    search = ndimage.binary_dilation(ghost, iterations=grow)
+            alpha, points = self.step(nxt, gray, g2, alpha, points, colours, search)
+            area = float((alpha > 0.5).sum())
+            c = _centroid(alpha)
+            if ref_area > 0 and area >= self.whole * ref_area and c is not None:
+                if prev_c is not None and abs(t - good_t) == 1:
+                    vel = 0.5 * vel + 0.5 * (c - prev_c)
+                good, good_t = alpha, t
+                ref_area = 0.9 * ref_area + 0.1 * area  # the object's apparent size may drift slowly
+            prev_c = c
             out[t] = alpha
             gray = g2
             if tick:
@@ -198,7 +251,6 @@ class FlowPropagator:
             raise PropagationError(f"key frames {order} outside the episode (0..{n_frames - 1})")
         first = read_frame(order[0])
         out = np.zeros((n_frames, *first.shape[:2]), np.float32)
-        total = 0
         chains: list[tuple[int, int]] = []  # (start key, stop): frames strictly between get predictions
         chains.append((order[0], -1))
         for a, b in zip(order, order[1:]):

@@ -178,7 +178,10 @@ class RandomWalkerSegmenter:
     which converge slowly when large regions are far from every seed (measured: 0.15 s vs 5 s at 128x96).
     """
 
-    beta: float = 250.0
+    # skimage's default (130) and higher make low-contrast table texture act like walls, so probabilities
+    # between seeds become arbitrary (measured: a split, occluded disk at 48x64 gave IoU 0.26 at beta 250,
+    # 0.92 at 90; 6 synthetic episodes propagated: 0.973 vs 0.976 mean IoU).
+    beta: float = 90.0
     max_side: int = 160
     gain: float = 2.0
     name: str = "random-walker"

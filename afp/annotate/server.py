@@ -194,6 +194,16 @@ class Handler(BaseHTTPRequestHandler):
         except ValueError:
             raise _HttpError(400, "bad Content-Length")
         if n > MAX_BODY:
+            # Read (and drop) a moderately oversized body so the client sees the 413 instead of a reset
+            # connection; anything far larger is not read at all and the connection is closed.
+            self.close_connection = True
+            if n <= 8 * MAX_BODY:
+                left = n
+                while left > 0:
+                    chunk = self.rfile.read(min(left, 1 << 16))
+                    if not chunk:
+                        break
+                    left -= len(chunk)
             raise _HttpError(413, f"request body too large ({n} bytes; the limit is {MAX_BODY})")
         raw = self.rfile.read(n) if n else b"{}"
         try:

@@ -42,9 +42,14 @@ def _disk_alpha(h: int, w: int, cx: float, cy: float, r: float) -> np.ndarray:
 
 def make_episode(
     n_frames: int = 24, size: tuple[int, int] = (96, 128), *, seed: int = 0, occluder: bool = True,
-    distractor: bool = True,
+    distractor: bool = True, vary: bool = False,
 ) -> SyntheticEpisode:
-    """Build one episode. ``size`` is (H, W)."""
+    """Build one episode. ``size`` is (H, W).
+
+    With ``vary=False`` (tests) the layout is fixed and only the texture depends on ``seed``; with
+    ``vary=True`` (the benchmark) the seed also draws the disk's colour, size, path and speed, the
+    distractor's colour and path, and the occluder's width and direction (it always crosses the disk).
+    """
     if n_frames < 1:
         raise ValueError(f"n_frames must be >= 1, got {n_frames}")
     h, w = size
@@ -52,28 +57,44 @@ def make_episode(
     bg = _texture(rng, h, w)
     r = 0.16 * min(h, w)
     color = np.array([220.0, 40.0, 40.0], np.float32)
+    x0, x1, y0, wobble = 0.25, 0.75, 0.5, 0.12
+    sq_color, sq_x0, sq_x1, sq_y = (40.0, 70.0, 210.0), 0.8, 0.3, 0.2
+    bar_from, bar_to, bar_half = 0.95, 0.25, 0.05
+    if vary:
+        from colorsys import hsv_to_rgb
+
+        color = np.array(hsv_to_rgb(rng.uniform(0, 1), rng.uniform(0.6, 1), rng.uniform(0.7, 1)), np.float32) * 255
+        sq_color = tuple(float(c) * 255 for c in hsv_to_rgb(rng.uniform(0, 1), 0.8, 0.8))
+        r = rng.uniform(0.12, 0.2) * min(h, w)
+        if rng.random() < 0.5:
+            x0, x1 = x1, x0
+        x0, x1 = x0 + rng.uniform(-0.08, 0.08), x1 + rng.uniform(-0.08, 0.08)
+        y0, wobble = rng.uniform(0.4, 0.65), rng.uniform(0.0, 0.15)
+        sq_x0, sq_x1, sq_y = rng.uniform(0.6, 0.9), rng.uniform(0.1, 0.4), rng.uniform(0.12, 0.22)
+        bar_half = rng.uniform(0.03, 0.07)
+        # the bar moves against the disk, so they cross mid-episode
+        bar_from, bar_to = (0.95, 0.25) if x1 > x0 else (0.05, 0.75)
     frames, masks, centers = [], [], []
     for t in range(n_frames):
         s = t / max(n_frames - 1, 1)
-        cx = w * (0.25 + 0.5 * s)
-        cy = h * (0.5 + 0.12 * np.sin(2 * np.pi * s))
+        cx = w * (x0 + (x1 - x0) * s)
+        cy = h * (y0 + wobble * np.sin(2 * np.pi * s))
         img = bg.copy()
         if distractor:
-            # A blue square moving right-to-left in the upper band; it is not task-relevant.
-            sx, sy, half = w * (0.8 - 0.5 * s), h * 0.2, 0.09 * min(h, w)
-            x0, x1 = int(round(sx - half)), int(round(sx + half))
-            y0, y1 = int(round(sy - half)), int(round(sy + half))
-            img[max(y0, 0):max(y1, 0), max(x0, 0):max(x1, 0)] = (40.0, 70.0, 210.0)
+            # A square moving across the upper band; it is not task-relevant.
+            sx, sy, half = w * (sq_x0 + (sq_x1 - sq_x0) * s), h * sq_y, 0.09 * min(h, w)
+            a0, a1 = int(round(sx - half)), int(round(sx + half))
+            b0, b1 = int(round(sy - half)), int(round(sy + half))
+            img[max(b0, 0):max(b1, 0), max(a0, 0):max(a1, 0)] = sq_color
         a = _disk_alpha(h, w, cx, cy, r)
         img = img * (1 - a[..., None]) + color * a[..., None]
         vis = a.copy()
         if occluder:
-            # A vertical grey bar sweeping right-to-left, in front of the disk mid-episode.
-            bx, half_w = w * (0.95 - 0.7 * s), 0.05 * w
-            x0, x1 = int(round(bx - half_w)), int(round(bx + half_w))
-            x0, x1 = max(x0, 0), max(x1, 0)
-            img[:, x0:x1] = (90.0, 90.0, 95.0)
-            vis[:, x0:x1] = 0.0
+            # A vertical grey bar sweeping across, in front of the disk mid-episode.
+            bx, half_w = w * (bar_from + (bar_to - bar_from) * s), bar_half * w
+            c0, c1 = max(int(round(bx - half_w)), 0), max(int(round(bx + half_w)), 0)
+            img[:, c0:c1] = (90.0, 90.0, 95.0)
+            vis[:, c0:c1] = 0.0
         frames.append(np.clip(img, 0, 255).astype(np.uint8))
         masks.append(vis.astype(np.float32))
         centers.append((cx, cy))

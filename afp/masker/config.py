@@ -3,6 +3,8 @@
 The ``reference`` preset matches the paper's reference masker (VMFormer sizes: width 256, FFN 1024,
 8 heads, 4 sampling points, one encoder and one decoder layer, one query, T = 5). ``small`` is a
 narrow build of the *same* architecture (MobileNetV3 at width 0.5, width 64) for CPU tests and demos.
+``cpu`` keeps the full-width (ImageNet-loadable) backbone with width 128 and a narrow fine mask head,
+for real use on machines without a GPU (see ``benchmarks/masker_speed.py`` for what each costs).
 
 Configs load from YAML and take ``key=value`` overrides with dotted keys (``model.d_model=128``), so a
 run is described by one file plus a few command-line changes; validation errors name each bad field.
@@ -45,6 +47,9 @@ class MaskerConfig(BaseModel):
     query_temporal: Literal["scalar", "vector", "none"] = Field(
         "scalar", description="query-level temporal summary weights: Linear(C->1) (VMFormer), Linear(C->C), or off"
     )
+    head_fine_dim: int | None = Field(
+        None, ge=4, description="width of the mask head's s4 output and s2 stage (None: d_model); the CPU-speed knob"
+    )
     feature_temporal: bool = Field(True, description="VMFormer's recurrent update on half the channels at each FPN stage")
     text_encoder: TextEncoderName = Field("minilm", description="frozen text encoder; 'hashing' is for fast tests only")
     text_dim: int | None = Field(None, description="embedding width; filled from the encoder when None")
@@ -56,6 +61,8 @@ class MaskerConfig(BaseModel):
             raise ValueError(f"d_model ({self.d_model}) must be divisible by n_heads ({self.n_heads})")
         if self.d_model % self.gn_groups:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by gn_groups ({self.gn_groups})")
+        if self.head_fine_dim is not None and (self.head_fine_dim % self.gn_groups or self.head_fine_dim % 2):
+            raise ValueError(f"head_fine_dim ({self.head_fine_dim}) must be even and divisible by gn_groups ({self.gn_groups})")
         if self.d_model % 4:
             raise ValueError(f"d_model ({self.d_model}) must be divisible by 4 (sine position embedding, half-channel split)")
         return self
@@ -71,6 +78,13 @@ PRESETS: dict[str, dict[str, Any]] = {
         "gn_groups": 8,
         "backbone_width": 0.5,
         "backbone_pretrained": False,
+        "head_fine_dim": 32,
+    },
+    "cpu": {
+        "d_model": 128,
+        "ffn_dim": 512,
+        "gn_groups": 16,
+        "head_fine_dim": 32,
     },
 }
 
@@ -131,6 +145,7 @@ class TrainConfig(BaseModel):
     focal_gamma: float = 2.0
     val_every: int = Field(1, ge=1, description="validate every N epochs")
     save_every: int = Field(1, ge=1, description="checkpoint every N epochs")
+    keep_checkpoints: int = Field(3, ge=1, description="keep this many newest checkpoints of a run (older are deleted)")
     log_every: int = Field(10, ge=1, description="log training loss every N steps")
     bn_recalibration_batches: int = Field(
         16, ge=0, description="before validating and saving, recompute BatchNorm running stats over this many batches"

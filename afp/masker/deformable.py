@@ -46,15 +46,17 @@ def deformable_sample(
         raise ValueError(f"level shapes {list(shapes)} cover {sum(h * w for h, w in shapes)} tokens, value has {s}")
     grids = 2.0 * locations - 1.0
     per_level = value.split([h * w for h, w in shapes], dim=1)
-    sampled = []
+    attn = weights.transpose(1, 2).reshape(b * m, q, n_levels, n_points)
+    out = None
+    # Weight and sum each level as soon as it is sampled: stacking all levels first would materialise a
+    # [B*M, Dh, Q, L*P] tensor (~130 MB for one 5-frame window at 224 px) only to reduce it again.
     for lvl, (h, w) in enumerate(shapes):
         v = per_level[lvl].permute(0, 2, 3, 1).reshape(b * m, dh, h, w)
         g = grids[:, :, :, lvl].transpose(1, 2).reshape(b * m, q, n_points, 2)
-        sampled.append(F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False))
-    stacked = torch.stack(sampled, dim=-2).flatten(-2)  # [B*M, Dh, Q, L*P]
-    attn = weights.transpose(1, 2).reshape(b * m, 1, q, n_levels * n_points)
-    out = (stacked * attn).sum(-1)  # [B*M, Dh, Q]
-    return out.view(b, m * dh, q).transpose(1, 2).contiguous()
+        s = F.grid_sample(v, g, mode="bilinear", padding_mode="zeros", align_corners=False)  # [B*M, Dh, Q, P]
+        part = torch.matmul(s.permute(0, 2, 1, 3), attn[:, :, lvl, :, None])[..., 0]  # [B*M, Q, Dh]
+        out = part if out is None else out + part
+    return out.view(b, m, q, dh).permute(0, 2, 1, 3).reshape(b, q, m * dh)
 
 
 def deformable_sample_dense(

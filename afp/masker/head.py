@@ -4,6 +4,10 @@ s16 -> s8 -> s4 (each stage: VMFormer's feature temporal update, then 3x3 conv +
 upsample, add the next encoder level), then the backbone's s2 map projected to the same width joins
 for edge detail. A final 1x1 conv gives ``D_t`` (no activation, so scores can be negative as well as
 positive); the score of query ``i`` at pixel ``u`` is ``q_i . D_t(u)`` (paper Eq. for ``s_{t,i}``).
+
+``fine_dim`` (default: ``d``) narrows the s4 stage's output and the s2 stage: at width 256 those two
+3x3 convs cost ~9 of the reference masker's ~15 GMACs per 224 px frame, most of its CPU time. The
+final 1x1 conv maps back to ``d`` so ``D_t`` still has the queries' width.
 """
 
 from __future__ import annotations
@@ -24,12 +28,14 @@ def conv_gn_relu(cin: int, cout: int, k: int, groups: int) -> nn.Sequential:
 class MaskHead(nn.Module):
     STAGES = ("s16", "s8", "s4", "s2")
 
-    def __init__(self, d: int, s2_channels: int, gn_groups: int, feature_temporal: bool) -> None:
+    def __init__(self, d: int, s2_channels: int, gn_groups: int, feature_temporal: bool, fine_dim: int | None = None) -> None:
         super().__init__()
-        self.s2_proj = nn.Sequential(nn.Conv2d(s2_channels, d, 1, bias=False), nn.GroupNorm(gn_groups, d))
-        self.convs = nn.ModuleDict({s: conv_gn_relu(d, d, 3, gn_groups) for s in self.STAGES})
-        self.temporal = nn.ModuleDict({s: FeatureTemporal(d) for s in self.STAGES}) if feature_temporal else None
-        self.mask_features = nn.Conv2d(d, d, 1)
+        f = fine_dim or d
+        self.s2_proj = nn.Sequential(nn.Conv2d(s2_channels, f, 1, bias=False), nn.GroupNorm(gn_groups, f))
+        widths = {"s16": (d, d), "s8": (d, d), "s4": (d, f), "s2": (f, f)}  # (input, output) channels
+        self.convs = nn.ModuleDict({s: conv_gn_relu(i, o, 3, gn_groups) for s, (i, o) in widths.items()})
+        self.temporal = nn.ModuleDict({s: FeatureTemporal(widths[s][0]) for s in self.STAGES}) if feature_temporal else None
+        self.mask_features = nn.Conv2d(f, d, 1)
 
     def _stage(self, name: str, x: torch.Tensor, num_frames: int) -> torch.Tensor:
         if self.temporal is not None:

@@ -38,7 +38,7 @@ class AFPMasker(nn.Module):
                                          config.enc_layers, config.dropout)
         self.decoder = QueryDecoder(d, config.ffn_dim, config.n_heads, config.n_points, n_levels, config.dec_layers,
                                     config.dropout, config.num_queries, config.query_temporal, config.text_dim)
-        self.head = MaskHead(d, ch["s2"], config.gn_groups, config.feature_temporal)
+        self.head = MaskHead(d, ch["s2"], config.gn_groups, config.feature_temporal, config.head_fine_dim)
 
     @property
     def weights_source(self) -> str:

@@ -72,8 +72,10 @@ def write_paper_layout(root: str | Path, *, scenarios: int = 2, episodes: int = 
 
 
 def write_lerobot(root: str | Path, *, episodes: int = 2, n_frames: int = 6, size: tuple[int, int] = (48, 64),
-                  cameras: tuple[str, ...] = ("top",), seed: int = 0, masks: str = "feature", fps: int = 10) -> Path:
-    """A LeRobot v3 dataset (images stored as PNG, no video codec) with masks as features or in a store.
+                  cameras: tuple[str, ...] = ("top",), seed: int = 0, masks: str = "feature", fps: int = 10,
+                  video: bool = False) -> Path:
+    """A LeRobot v3 dataset with masks as features or in a store; frames as PNG images, or as video
+    (``video=True``: encoded by LeRobot's default codec, decoded with pyav when read).
 
     ``masks="feature"`` adds ``observation.afp_mask.<cam>`` float32 ``(1, H, W)``; ``"store"`` writes
     them to ``<root>/afp_masks`` (a :class:`~afp.mask_store.MaskStore`); ``"none"`` writes no masks.
@@ -89,14 +91,14 @@ def write_lerobot(root: str | Path, *, episodes: int = 2, n_frames: int = 6, siz
     if masks not in ("feature", "store", "none"):
         raise ValueError(f"masks must be 'feature', 'store' or 'none', got {masks!r}")
     h, w = size
-    feats = {f"observation.images.{c}": {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+    feats = {f"observation.images.{c}": {"dtype": "video" if video else "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
              for c in cameras}
     if masks == "feature":
         feats.update({mask_feature_key(c): {"dtype": "float32", "shape": (1, h, w), "names": None} for c in cameras})
     feats["observation.state"] = {"dtype": "float32", "shape": (2,), "names": None}
     feats["action"] = {"dtype": "float32", "shape": (2,), "names": None}
     root = Path(root)
-    ds = LeRobotDataset.create(f"local/{root.name}", fps=fps, features=feats, root=root, use_videos=False)
+    ds = LeRobotDataset.create(f"local/{root.name}", fps=fps, features=feats, root=root, use_videos=video)
     targets = list(COLORS)
     store_masks: dict[int, dict[str, np.ndarray]] = {}
     for e in range(episodes):

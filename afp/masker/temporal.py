@@ -56,7 +56,8 @@ class QueryTemporal(nn.Module):
         super().__init__()
         if mode not in ("scalar", "vector"):
             raise ValueError(f"QueryTemporal mode must be 'scalar' or 'vector', got {mode!r}")
-        self.score = nn.Linear(channels, 1 if mode == "scalar" else channels)
+        # No bias: a term shared by all frames cancels in the softmax over T (it would never learn).
+        self.score = nn.Linear(channels, 1 if mode == "scalar" else channels, bias=False)
 
     def forward(self, q: torch.Tensor, num_frames: int) -> torch.Tensor:
         """``q [B*T, Nq, C]`` -> the summary ``[B*T, Nq, C]`` (to be added to ``q``)."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import random
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -285,8 +286,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
                  "text_encoder": text.name, "val": last_val}
         state = {"epoch": epoch, "batch": batch_pos, "step": step, "python_rng": random.getstate()}
         text.save()
-        return save_checkpoint(run / "checkpoints" / f"step_{step:07d}", model, mcfg, extra=extra, optimizer=optim,
+        path = save_checkpoint(run / "checkpoints" / f"step_{step:07d}", model, mcfg, extra=extra, optimizer=optim,
                                trainer_state=state)
+        old = sorted(p for p in (run / "checkpoints").glob("step_*") if p.is_dir() and p != path)
+        for stale in old[: max(0, len(old) + 1 - cfg.keep_checkpoints)]:
+            shutil.rmtree(stale, ignore_errors=True)
+        return path
 
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                   TimeRemainingColumn(), console=console, disable=not cfg.progress, transient=False) as prog:

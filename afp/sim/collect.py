@@ -219,13 +219,15 @@ def _known_cameras(task: TaskSpec) -> tuple[str, ...]:
 
 
 def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: list[int], out: Path, repo_id: str) -> int:
+    import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from afp.mask_store import MaskStore
 
+    datasets.disable_progress_bars()  # one "Map" bar per episode would drown afp's own progress bar
     ds = LeRobotDataset.create(
         repo_id=repo_id, fps=CONTROL_FREQ, features=features_for(config.cameras, config.size), root=out,
-        robot_type="panda", use_videos=False,
+        robot_type="panda", use_videos=False, video_backend="pyav",  # pyav: no torchcodec/FFmpeg probe noise
     )  # fmt: skip
     frames = 0
     masks_per_episode: list[dict[str, np.ndarray]] = []
@@ -244,6 +246,9 @@ def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: li
             frames += n
     finally:
         ds.finalize()
+    images = out / "images"  # LeRobot's scratch folder for PNGs; empty once the episodes are saved
+    if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
+        shutil.rmtree(images)
     store = MaskStore(out / "afp_masks", create=True)
     import torch
 

@@ -22,6 +22,7 @@ from afp.sim.scene import (
     DistractorPlan,
     build_distractor,
     check_setting,
+    footprint_radius,
     plan_distractors,
     reseed_samplers,
     sample_distractor_poses,
@@ -91,9 +92,9 @@ class AfpSceneMixin:
         model, data = sim.model._model, sim.data._data
         eef = data.site_xpos[self.robots[0].eef_site_id["right"]]
         keepouts = task_keepouts(model, data, self.afp_keepout_bodies, eef[:2])
-        radii = [float(d.horizontal_radius) for d in self._afp_distractors]
+        radii = [footprint_radius(model, data, model.body(d.root_body).id) for d in self._afp_distractors]
         table = np.asarray(self.table_offset, float)
-        half = np.asarray(self.table_full_size[:2], float) / 2 * 0.85
+        half = np.asarray(self.table_full_size[:2], float) / 2 * 0.95
         poses = sample_distractor_poses(self._afp_seed, radii, keepouts, table_xy=(table[0], table[1]), half_extent=(half[0], half[1]))
         for obj, (x, y, yaw) in zip(self._afp_distractors, poses):
             z = table[2] - float(obj.bottom_offset[2]) + 0.004
@@ -273,3 +274,111 @@ def three_piece_assembly_class() -> type:
             return bool(in_base and in_p1 and released)
 
     return ThreePieceAssembly
+
+
+# Coffee geometry (metres, half sizes): a square pod holder, the machine's column on its +y side (so the
+# front camera sees into the holder) and a lid hinged along the holder's -y edge, opening upwards; the
+# open lid's top face looks away from the column, which leaves room to push it shut from behind.
+COFFEE = {
+    "holder": dict(outer_half=0.04, floor_half_height=0.004, wall_half=0.006, wall_half_height=0.022),
+    "lid_half": (0.04, 0.04, 0.005),
+    "column_half": (0.05, 0.03, 0.07),
+    "pod": (0.02, 0.02),  # radius, half height
+    "lid_open": 1.5,  # rad from closed: nearly upright, clear of the holder opening
+}
+
+
+def coffee_machine_object(name: str = "coffee_machine"):
+    """Pod holder (a square socket), a column on its +y side and a lid on a hinge along its -y edge.
+
+    The lid's hinge angle is 0 when closed (flat on the holder) and grows as it opens; a little joint
+    friction holds it wherever it is left, so an open lid stays open until pushed down.
+    """
+    import_robosuite()
+    from robosuite.models.objects import BoxObject, CompositeBodyObject
+    from robosuite.utils.mjcf_utils import array_to_string
+
+    h = COFFEE["holder"]
+    holder_half_h = h["floor_half_height"] + h["wall_half_height"]
+    holder = socket_object("holder", rgba=(0.15, 0.15, 0.15, 1), density=4000.0, **h)
+    lx, ly, lz = COFFEE["lid_half"]
+    lid = BoxObject(name="lid", size=[lx, ly, lz], rgba=[0.75, 0.1, 0.1, 1], density=400.0)
+    cx, cy, cz = COFFEE["column_half"]
+    column = BoxObject(name="column", size=[cx, cy, cz], rgba=[0.85, 0.85, 0.8, 1], density=4000.0)
+    hinge = {
+        "name": "lid_hinge", "type": "hinge", "axis": "1 0 0", "pos": array_to_string([0.0, -ly, -lz]),
+        "limited": "true", "range": "0 1.6", "frictionloss": "0.05", "damping": "0.01",
+    }  # fmt: skip
+    return CompositeBodyObject(
+        name=name,
+        objects=[holder, column, lid],
+        object_locations=[np.zeros(3), np.array([0.0, h["outer_half"] + cy + 0.004, cz - holder_half_h]), np.array([0.0, 0.0, holder_half_h + lz + 0.001])],
+        object_quats=[None, None, None],
+        object_parents=[None, None, None],
+        body_joints={lid.root_body: [hinge]},
+    )
+
+
+@lru_cache(maxsize=None)
+def coffee_class() -> type:
+    """Coffee: put the pod into the machine's holder and close the lid (our own primitive-built machine)."""
+    import_robosuite()
+    from robosuite.environments.manipulation.stack import Stack
+    from robosuite.models.arenas import TableArena
+    from robosuite.models.objects import CylinderObject
+    from robosuite.models.tasks import ManipulationTask
+    from robosuite.utils.placement_samplers import SequentialCompositeSampler
+
+    class Coffee(Stack):
+        def _load_model(self) -> None:
+            super(Stack, self)._load_model()
+            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
+            self.robots[0].robot_model.set_base_xpos(xpos)
+            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
+            arena.set_origin([0, 0, 0])
+            self.machine = coffee_machine_object()
+            r, hh = COFFEE["pod"]
+            self.pod = CylinderObject(name="pod", size=[r, hh], rgba=[0.55, 0.35, 0.15, 1], density=300.0, friction=[1.5, 0.005, 0.0001])
+            if self.placement_initializer is None:
+                s = SequentialCompositeSampler(name="ObjectSampler")
+                s.append_sampler(uniform_sampler("MachineSampler", [self.machine], [0.02, 0.10], [-0.12, 0.12], self.table_offset, rotation=0.0))
+                s.append_sampler(uniform_sampler("PodSampler", [self.pod], [-0.16, -0.02], [-0.16, 0.16], self.table_offset))
+                self.placement_initializer = s
+            else:
+                self.placement_initializer.reset()
+                self.placement_initializer.add_objects_to_sampler("MachineSampler", self.machine)
+                self.placement_initializer.add_objects_to_sampler("PodSampler", self.pod)
+            self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r_.robot_model for r_ in self.robots], mujoco_objects=[self.machine, self.pod])
+
+        def _setup_references(self) -> None:
+            super(Stack, self)._setup_references()
+            self.machine_body_id = self.sim.model.body_name2id(self.machine.root_body)
+            self.pod_body_id = self.sim.model.body_name2id(self.pod.root_body)
+            self.lid_joint = [j for j in self.sim.model.joint_names if j and j.endswith("lid_hinge")][0]
+
+        def _setup_observables(self):
+            return super(Stack, self)._setup_observables()
+
+        def visualize(self, vis_settings):
+            super(Stack, self).visualize(vis_settings=vis_settings)
+
+        def _reset_internal(self) -> None:
+            super()._reset_internal()
+            self.sim.data.set_joint_qpos(self.lid_joint, COFFEE["lid_open"])
+            self.sim.forward()
+
+        @property
+        def lid_angle(self) -> float:
+            return float(self.sim.data.get_joint_qpos(self.lid_joint))
+
+        def reward(self, action=None) -> float:
+            return float(self._check_success())
+
+        def _check_success(self) -> bool:
+            holder = self.sim.data.body_xpos[self.machine_body_id]
+            pod = self.sim.data.body_xpos[self.pod_body_id]
+            inside = np.linalg.norm(pod[:2] - holder[:2]) < 0.012 and pod[2] < holder[2] + 0.01
+            gripper = self.robots[0].gripper["right"]
+            return bool(inside and self.lid_angle < 0.08 and not self._check_grasp(gripper=gripper, object_geoms=self.pod))
+
+    return Coffee

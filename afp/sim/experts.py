@@ -109,6 +109,7 @@ class Phase:
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     verify: Callable[[Sim], bool] | None = None  # checked when the phase ends; False -> go back
     retry_from: int = 0  # phase index to go back to (counted within this machine)
+    done_when: Callable[[Sim], bool] | None = None  # ends the phase early (e.g. "the lid is shut")
 
 
 class PhaseMachine:
@@ -162,7 +163,8 @@ class PhaseMachine:
         reached = bool(np.linalg.norm(err) < p.tol and abs(yaw_err) < 0.05)
         if reached:
             self._held += 1
-        if (reached and self._held > p.hold) or self._steps >= p.max_steps:
+        finished = p.done_when is not None and p.done_when(sim)
+        if finished or (reached and self._held > p.hold) or self._steps >= p.max_steps:
             self._steps = self._held = 0
             if p.verify is not None and not p.verify(sim) and self.retries < self.max_retries:
                 self.retries += 1

@@ -47,7 +47,7 @@ def task_gallery(out: str | Path, tasks: Sequence[str], *, seed: int = 0, camera
             if col == 0:
                 ax.set_ylabel(get_task(name).title)
     fig.suptitle(f"afp sim tasks ({camera}, seed {seed})")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 0.985))  # keep the column titles clear of the suptitle
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=80)

@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import time
-from typing import Callable
+from typing import Callable, Sequence
 
 from afp.sim.scene import SETTINGS
 
 
-def measure_expert(task_name: str, episodes: int, seed: int = 0, on_episode: Callable[[str, int, bool], None] | None = None) -> dict:
-    """Run the expert on seeds ``seed .. seed+episodes-1`` in ID and OOD; return counts and timing."""
+def measure_expert(
+    task_name: str,
+    episodes: int,
+    seed: int = 0,
+    on_episode: Callable[[str, int, bool], None] | None = None,
+    settings: Sequence[str] = SETTINGS,
+) -> dict:
+    """Run the expert on seeds ``seed .. seed+episodes-1`` in each setting; return counts and timing."""
     from afp.sim.episode import make_env, run_expert
     from afp.sim.tasks import get_task
 
@@ -17,7 +23,7 @@ def measure_expert(task_name: str, episodes: int, seed: int = 0, on_episode: Cal
     env = make_env(task)
     out: dict = {"episodes": episodes, "seed": seed}
     try:
-        for setting in SETTINGS:
+        for setting in settings:
             t0 = time.perf_counter()
             ok = 0
             for s in range(seed, seed + episodes):

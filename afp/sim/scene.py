@@ -143,14 +143,25 @@ def build_distractor(spec: DistractorSpec):
     return obj
 
 
-def _rbound_xy(model, data, body_id: int) -> float:
-    """Horizontal radius of a body's subtree around its own position (from geom bounding spheres)."""
+def footprint_radius(model, data, body_id: int) -> float:
+    """Horizontal radius of a body's subtree around the body's position, from each geom's bounding box.
+
+    Tighter than robosuite's ``horizontal_radius`` (0.11 m for a nut, whose handle is one side only) and
+    than bounding spheres (which count height), so crowded OOD tables still fit 3-5 distractors.
+    """
     centre = data.xpos[body_id, :2]
-    sub = [b for b in range(model.nbody) if _is_descendant(model, b, body_id)]
+    sub = {b for b in range(model.nbody) if _is_descendant(model, b, body_id)}
     r = 0.0
     for g in range(model.ngeom):
-        if int(model.geom_bodyid[g]) in sub:
-            r = max(r, float(np.linalg.norm(data.geom_xpos[g, :2] - centre) + model.geom_rbound[g]))
+        if int(model.geom_bodyid[g]) not in sub:
+            continue
+        half = np.asarray(model.geom_aabb[g, 3:])
+        rot = np.asarray(data.geom_xmat[g]).reshape(3, 3)
+        c = data.geom_xpos[g] + rot @ np.asarray(model.geom_aabb[g, :3])
+        # the box's corners in the world, projected on the table
+        corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half
+        xy = (corners @ rot.T)[:, :2] + c[:2]
+        r = max(r, float(np.linalg.norm(xy - centre, axis=1).max()))
     return r
 
 
@@ -175,7 +186,7 @@ def task_keepouts(model, data, relevant_roots: Sequence[str], gripper_xy: np.nda
     out = [Keepout((float(gripper_xy[0]), float(gripper_xy[1])), gripper_radius)]
     for name in relevant_roots:
         bid = model.body(name).id
-        r = min(_rbound_xy(model, data, bid), 0.25)
+        r = min(footprint_radius(model, data, bid), 0.25)
         out.append(Keepout((float(data.xpos[bid, 0]), float(data.xpos[bid, 1])), r))
     return out
 
@@ -187,8 +198,8 @@ def sample_distractor_poses(
     *,
     table_xy: tuple[float, float],
     half_extent: tuple[float, float],
-    margin: float = 0.02,
-    tries: int = 500,
+    margin: float = 0.015,
+    tries: int = 2000,
 ) -> list[tuple[float, float, float]]:
     """(x, y, yaw) per distractor by rejection sampling; raise if the table is too crowded."""
     rng = scene_rng(seed, 2)

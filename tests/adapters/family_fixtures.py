@@ -54,3 +54,25 @@ def one_thread() -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(n)
+
+
+def evaluate(adapter: Any, policy: torch.nn.Module, seeds: tuple[int, ...] = (0, 1, 2, 3),
+             indices: tuple[int, ...] = (0, 3, 6, 9, 12, 15)) -> tuple[float, float]:
+    """Mean (policy loss, AFP loss) on fixed frames and fixed noise seeds.
+
+    Diffusion/flow-matching losses swing with the sampled noise level far more than a few dozen steps
+    move them, so "the loss fell" is judged on the same frames and the same noise before and after.
+    """
+    from afp.grounding import afp_loss, pool_mask_to_grid
+
+    raw = raw_batch(adapter, policy, indices)
+    masks = {c: raw["observation.afp_mask." + c.split(".")[-1]] for c in adapter.camera_keys(policy)}
+    batch = adapter.preprocess(policy, raw)
+    acts, afps = [], []
+    with torch.no_grad():
+        for s in seeds:
+            torch.manual_seed(s)
+            out = adapter.forward(policy, batch)
+            acts.append(float(out.action_loss))
+            afps.append(afp_loss(out.attention, pool_mask_to_grid(masks, out.grid)).item())
+    return sum(acts) / len(acts), sum(afps) / len(afps)

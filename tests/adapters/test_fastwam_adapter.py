@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from family_fixtures import one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
+from family_fixtures import evaluate, one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 
@@ -120,16 +120,19 @@ def test_finetune_cli_losses_fall_and_policy_reloads(adapter, tmp_path):
 
     out = tmp_path / "run"
     args = ["finetune", "--adapter", "fastwam", "--dataset", str(toy_dataset()), "--masks", "feature",
-            "--output-dir", str(out), "--steps", "40", "--batch-size", "4", "--seed", "0", "--no-progress",
+            "--output-dir", str(out), "--steps", "30", "--batch-size", "2", "--seed", "0", "--no-progress",
             "--set", "policy.tiny=true", "--set", "afp.lam=2000", "--set", "optim.lr=0.003",
-            "--set", "optim.weight_decay=0", "--set", "log_every=10", "--set", "save_every=40"]
+            "--set", "optim.weight_decay=0", "--set", "log_every=10", "--set", "save_every=30"]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
     rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    first, last = rows[0], rows[-1]
-    assert last["action_loss"] < first["action_loss"]
-    assert last["afp_loss"] < first["afp_loss"]
+    assert len(rows) == 3 and all(math.isfinite(r["action_loss"]) and math.isfinite(r["afp_loss"]) for r in rows)
     pol_dir = out / "policy"
+    torch.manual_seed(0)  # the trainer seeds 0 before building: the same initialisation
+    act0, afp0 = evaluate(adapter, adapter.build_policy(toy_meta(), {"tiny": True}))
+    act1, afp1 = evaluate(adapter, adapter.load_policy(str(pol_dir), toy_meta()))
+    print(f"fastwam e2e: loss {act0:.4f} -> {act1:.4f}, afp {afp0:.4f} -> {afp1:.4f}")
+    assert act1 < act0 and afp1 < 0.7 * afp0
     assert (pol_dir / "model.safetensors").is_file() and (pol_dir / "config.json").is_file()
     loaded = adapter.load_policy(str(pol_dir), toy_meta())
     again = adapter.load_policy(str(pol_dir), toy_meta())

@@ -7,7 +7,7 @@ import math
 
 import pytest
 import torch
-from family_fixtures import one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
+from family_fixtures import evaluate, one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 
@@ -179,6 +179,10 @@ def test_finetune_cli_losses_fall_and_lora_reloads(adapter, tmp_path):
     assert last["action_loss"] < first["action_loss"]
     assert last["afp_loss"] < 0.7 * first["afp_loss"]
     pol_dir = out / "policy"
+    act0, afp0 = evaluate(adapter, adapter.build_policy(toy_meta(), {}), seeds=(0,))  # the run's initialisation
+    act1, afp1 = evaluate(adapter, adapter.load_policy(str(pol_dir), toy_meta()), seeds=(0,))
+    print(f"openvla e2e: loss {act0:.4f} -> {act1:.4f}, afp {afp0:.4f} -> {afp1:.4f}")
+    assert act1 < act0 and afp1 < 0.7 * afp0
     assert (pol_dir / "adapter_model.safetensors").is_file() and (pol_dir / "adapter_config.json").is_file()
     # the base (built here, not loaded) is saved as a remote-code checkpoint that loads without afp
     base = load_openvla_model(str(pol_dir / "base"))

@@ -8,10 +8,12 @@ import pytest
 import torch
 from transformers.models.gemma import modeling_gemma
 
-from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta
+from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp_adapters.pi05 import PI05Adapter
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @functools.lru_cache(maxsize=None)
@@ -130,3 +132,22 @@ def test_trainable_parameters_follow_the_policy_flags() -> None:
     assert any(".gemma_expert.model.layers.0.self_attn.q_proj" in n for n in names)
     assert adapter.counted_layers(frozen) == [0, 1]  # the expert's queries are still trained
     assert PI05Adapter(layers=[1]).counted_layers(frozen) == [1]
+
+
+def test_capture_saves_no_extra_tensors_for_backward() -> None:
+    adapter, policy, _, batch = _setup()
+
+    def saved(capture: bool) -> tuple[int, int]:
+        seen = [0, 0]
+
+        def pack(t: torch.Tensor) -> torch.Tensor:
+            seen[0] += 1
+            seen[1] += t.numel() * t.element_size()
+            return t
+
+        torch.manual_seed(2)
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            adapter.forward(policy, batch, capture=capture)
+        return seen[0], seen[1]
+
+    assert saved(True) == saved(False)

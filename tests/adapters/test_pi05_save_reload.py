@@ -8,13 +8,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import torch
 from transformers.models.gemma import modeling_gemma
 
-from vla_fixtures import toy_dataset, toy_meta
+from vla_fixtures import toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp_adapters.pi05 import PI05Adapter
 from afp_adapters.tiny.pi05 import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _act(policy: torch.nn.Module, pre, post) -> torch.Tensor:
@@ -56,3 +59,20 @@ def test_saved_policy_reloads_with_lerobot_from_pretrained_and_acts_the_same(tmp
     # The afp adapter's own load path gives the same policy.
     again = adapter.load_policy(str(out))
     assert torch.equal(again.model.action_out_proj.bias, policy.model.action_out_proj.bias)
+
+
+def test_load_refuses_a_silently_random_initialised_policy(tmp_path: Path) -> None:
+    """LeRobot's pi0.5 from_pretrained swallows load errors and returns random weights; the adapter does not."""
+    import json
+
+    import pytest
+
+    adapter = PI05Adapter()
+    policy = adapter.build_policy(toy_meta(), {"tiny": True})
+    out = tmp_path / "policy"
+    adapter.save_policy(policy, str(out))
+    sizes = json.loads((out / SIZES_FILE).read_text())
+    sizes["vlm_mlp"] = 48  # the checkpoint's MLPs no longer fit the model LeRobot builds
+    (out / SIZES_FILE).write_text(json.dumps(sizes))
+    with pytest.raises(RuntimeError, match="were not loaded"):
+        adapter.load_policy(str(out))

@@ -190,3 +190,15 @@ def test_property_no_nan_and_rows_sum_to_at_most_one(b, hk, groups, length, n_ro
     assert torch.isfinite(gq).all() and torch.isfinite(gk).all()
     probs, _ = probe_attention_rows(q, k, rows, mask=mask)
     assert probs.shape == (b, h, n_rows, length)
+
+
+def test_mask_holding_only_the_selected_rows():
+    q, k = _qk(lq=12, lk=12)
+    rows = torch.tensor([[6, 7, 8], [4, 5, 8]])
+    pad = torch.ones(2, 12, dtype=torch.bool)
+    pad[0, 10:] = False
+    full = causal_row_mask(torch.arange(12).expand(2, 12), 12, pad)
+    ref = probe_attention(q, k, rows, torch.arange(1, 6), mask=full, compute_dtype=torch.float64).attention
+    got = probe_attention(q, k, rows, torch.arange(1, 6), mask=causal_row_mask(rows, 12, pad),
+                          compute_dtype=torch.float64).attention
+    assert torch.allclose(ref, got)

@@ -7,10 +7,12 @@ import functools
 import pytest
 import torch
 
-from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta
+from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp_adapters.smolvla import PATCHED, SmolVLAAdapter, recording_eager_attention
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @functools.lru_cache(maxsize=None)
@@ -154,3 +156,26 @@ def test_trainable_parameters_follow_the_policy_flags() -> None:
     assert not any("vision_model" in n for n in fnames)
     assert not any(".text_model.layers.3." in n for n in fnames)  # lerobot freezes the last VLM layer
     assert adapter.describe(full)["trainable_parameters"] == sum(p.numel() for n, p in full.named_parameters() if p.requires_grad)
+
+
+def _saved_bytes(fn) -> tuple[int, int]:
+    """(count, bytes) of tensors autograd saves for backward while ``fn`` runs."""
+    seen = [0, 0]
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        seen[0] += 1
+        seen[1] += t.numel() * t.element_size()
+        return t
+
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        fn()
+    return seen[0], seen[1]
+
+
+def test_capture_saves_no_extra_tensors_for_backward() -> None:
+    adapter, policy, batch = _setup()
+    torch.manual_seed(2)
+    plain = _saved_bytes(lambda: adapter.forward(policy, batch, capture=False))
+    torch.manual_seed(2)
+    captured = _saved_bytes(lambda: adapter.forward(policy, batch, capture=True))
+    assert captured == plain, f"capture changed what autograd keeps alive: {plain} -> {captured}"

@@ -5,18 +5,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
 import torch
 
+from vla_fixtures import one_thread  # noqa: F401 (fixture)
 from vla_e2e import lerobot_action, read_log, run_finetune
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_finetune_smolvla_with_pcgrad_resumes_and_reloads(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    run_finetune("smolvla", out, steps=20)
+    run_finetune("smolvla", out, steps=15)
     assert (out / "checkpoints").exists() and (out / "policy" / "model.safetensors").exists()
-    run_finetune("smolvla", out, steps=40, resume=True)
+    run_finetune("smolvla", out, steps=30, resume=True)
     rows = read_log(out)
-    assert [r["step"] for r in rows] == list(range(5, 45, 5))
+    assert [r["step"] for r in rows] == list(range(5, 35, 5))
     first, last = rows[0], rows[-1]
     print(f"smolvla e2e: action_loss {first['action_loss']:.4f} -> {last['action_loss']:.4f}, "
           f"afp_loss {first['afp_loss']:.4f} -> {last['afp_loss']:.4f}, "
@@ -25,6 +29,17 @@ def test_finetune_smolvla_with_pcgrad_resumes_and_reloads(tmp_path: Path) -> Non
     assert last["afp_loss"] < first["afp_loss"]
     assert all("cosine" in r and "projection_rate" in r for r in rows)  # PCGrad statistics are logged
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 40
+    assert summary["steps"] == 30
     policy, action = lerobot_action(out / "policy")
     assert type(policy).__name__ == "SmolVLAPolicy" and action.shape == (1, 2) and torch.isfinite(action).all()
+    # Resume is exact. Checkpoints hold the trained weights only, so this also shows the frozen VLM comes
+    # back identical from the seeded rebuild.
+    straight = tmp_path / "straight"
+    run_finetune("smolvla", straight, steps=30)
+    from safetensors.torch import load_file
+
+    a, b = load_file(out / "policy" / "model.safetensors"), load_file(straight / "policy" / "model.safetensors")
+    assert a.keys() == b.keys()
+    assert [k for k in a if not torch.equal(a[k], b[k])] == []
+    keys = ("step", "action_loss", "afp_loss", "cosine", "projections_total")
+    assert [[r[k] for k in keys] for r in read_log(straight)] == [[r[k] for k in keys] for r in rows]

@@ -4,12 +4,15 @@ from __future__ import annotations
 
 import functools
 
+import pytest
 import torch
 
-from vla_fixtures import CAMERAS, toy_meta
+from vla_fixtures import CAMERAS, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp.grounding import pool_mask_to_grid
 from afp_adapters.smolvla import SmolVLAAdapter
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @functools.lru_cache(maxsize=None)

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
 from pathlib import Path
 
+import pytest
 import torch
 
-from vla_fixtures import toy_dataset, toy_meta
+from vla_fixtures import ONE_THREAD_ENV, toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp_adapters.smolvla import SmolVLAAdapter
 
@@ -36,6 +38,8 @@ RELOAD = textwrap.dedent(
     print("ACTION=" + json.dumps(action.tolist()))
     """
 )
+
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _action_in_process(adapter: SmolVLAAdapter, policy: torch.nn.Module) -> list:
@@ -66,7 +70,7 @@ def test_saved_policy_reloads_with_lerobot_alone_and_acts_the_same(tmp_path: Pat
     assert mask_keys == []  # mask features are not policy inputs
     want = _action_in_process(adapter, policy)
     proc = subprocess.run([sys.executable, "-c", RELOAD, str(out), str(toy_dataset())], capture_output=True,
-                          text=True, timeout=300)
+                          text=True, timeout=300, env={**os.environ, **ONE_THREAD_ENV})
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(next(l for l in proc.stdout.splitlines() if l.startswith("ACTION="))[7:])
     assert torch.allclose(torch.tensor(got), torch.tensor(want), atol=1e-5), (got, want)

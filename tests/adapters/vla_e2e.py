@@ -11,13 +11,18 @@ from typer.testing import CliRunner
 from vla_fixtures import toy_dataset
 
 
+# The tiny random-init policies' AFP gradient is ~1e-3 of the action gradient (measured: |g_act| ~ 10,
+# |g_afp| ~ 0.003-0.03), so lambda is set to balance the two for an overfit run that shows both falling.
+LAM, LR = 3000.0, 0.003
+
+
 def run_finetune(adapter: str, out: Path, steps: int, *, resume: bool = False, extra: list[str] = ()) -> Any:
     from afp.cli.main import app
 
     args = ["finetune", "--adapter", adapter, "--dataset", str(toy_dataset()), "--output-dir", str(out),
             "--steps", str(steps), "--batch-size", "4", "--seed", "0", "--no-progress",
-            "--set", "policy.tiny=true", "--set", "afp.lam=1.0", "--set", "afp.mode=pcgrad",
-            "--set", "optim.lr=0.001", "--set", "log_every=5", "--set", "save_every=10"]
+            "--set", "policy.tiny=true", "--set", f"afp.lam={LAM}", "--set", "afp.mode=pcgrad",
+            "--set", f"optim.lr={LR}", "--set", "log_every=5", "--set", "save_every=15"]
     for e in extra:
         args += ["--set", e]
     if resume:

@@ -15,6 +15,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import pytest
 import torch
 
 CAMERAS = ("observation.images.top", "observation.images.wrist")
@@ -67,3 +68,18 @@ def image_columns(n_per_camera: int, n_cameras: int, gap: int = 0, lead: int = 0
     """Key positions of consecutive cameras' image tokens (``lead`` tokens before, ``gap`` after each)."""
     cols = [torch.arange(n_per_camera) + i * (lead + n_per_camera + gap) + lead for i in range(n_cameras)]
     return torch.cat(cols)
+
+
+@pytest.fixture(autouse=False)
+def one_thread():
+    """Tiny models run fastest on one intra-op thread; on a loaded 2-core CI box, two threads spin-wait and
+    can be 100x slower. Restored afterwards so other tests keep their setting."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from afp.annotate.synthetic import SyntheticEpisode, make_episode, write_frames
@@ -78,9 +77,3 @@ def tiny_sam2_video(tmp_path_factory: pytest.TempPathFactory) -> Path:
     Sam2VideoProcessor(image_processor=Sam2ImageProcessor(size={"height": 128, "width": 128}),
                        video_processor=Sam2VideoVideoProcessor(size={"height": 128, "width": 128})).save_pretrained(path)
     return path
-
-
-def iou(a: np.ndarray, b: np.ndarray) -> float:
-    x, y = a > 0.5, b > 0.5
-    union = (x | y).sum()
-    return float((x & y).sum() / union) if union else 1.0

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import iou
+from annotate_helpers import iou
 from PIL import Image
 
 from afp.annotate.launch import LaunchOptions, create_app
@@ -85,7 +85,6 @@ def test_browser_annotate_propagate_save(served) -> None:
             with page.expect_response(lambda r: r.url.endswith("/api/undo")):
                 page.keyboard.press("Control+z")
             page.locator("#instruction").fill("push the red disk to the right")
-            page.wait_for_timeout(600)  # the instruction is sent after typing pauses
 
             page.locator("#propagate").click()
             expect(page.locator("#progress-label")).to_contain_text("propagated in", timeout=120_000)
@@ -106,19 +105,25 @@ def test_browser_annotate_propagate_save(served) -> None:
             page.keyboard.press("Home")
             expect(page.locator("#frame-label")).to_have_text("0 / 23")
 
-            page.locator("#save").click()
+            page.locator("#instruction").fill("push the red disk to the right, then stop")
+            page.locator("#save").click()  # right after typing: Save sends the pending instruction first
             expect(page.locator("#status")).to_contain_text("saved 24 frames", timeout=60_000)
             page.wait_for_timeout(300)
-            for target in (REPO / "test-artifacts" / "annotate.png", REPO / "docs" / "annotate.png"):
-                target.parent.mkdir(parents=True, exist_ok=True)
-                page.screenshot(path=str(target), full_page=True)
+            (REPO / "test-artifacts").mkdir(exist_ok=True)
+            page.screenshot(path=str(REPO / "test-artifacts" / "annotate.png"), full_page=True)
+            # For the docs: the correction frame, mid-occlusion, with its negative click on the bar.
+            with page.expect_response(lambda r: "/api/overlay/13.png" in r.url):
+                page.locator("#scrubber").fill("13")
+            page.wait_for_timeout(300)
+            page.screenshot(path=str(REPO / "docs" / "annotate.png"), full_page=True)
             assert not console_errors, console_errors
         finally:
             browser.close()
 
     ep_dir = out / "tabletop" / "episode_007"
     meta = json.loads((ep_dir / "annotation.json").read_text())
-    assert meta["instruction"] == "push the red disk to the right"
+    assert meta["instruction"] == "push the red disk to the right, then stop"
+    assert (ep_dir / "task_description.txt").read_text() == "push the red disk to the right, then stop\n"
     assert [l["name"] for l in meta["layers"]] == ["red disk", "gripper"]
     assert meta["backends"]["segmenter"] == "random-walker" and meta["backends"]["propagator"] == "flow"
     assert len(meta["points"]["0"]["red disk"]) == 5  # the undone sixth point is not there

@@ -7,9 +7,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from conftest import iou
-from test_annotate_server import Client
-from test_annotate_sources import make_lerobot_dataset
+from annotate_helpers import iou
+from annotate_helpers import Client
+from annotate_helpers import make_lerobot_dataset
 
 from afp.annotate.synthetic import make_episode, prompt_points
 from afp.mask_store import MaskStore

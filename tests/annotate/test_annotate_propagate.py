@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import iou
+from annotate_helpers import iou
 
 from afp.annotate.propagate import (FlowPropagator, KeyFrame, PropagationError, Sam2VideoPropagator,
                                     make_propagator, propagator_names, register_propagator)
@@ -104,3 +105,48 @@ def test_sam2_video_tiny_random_model_runs(tiny_sam2_video: Path) -> None:
     assert out.shape == (6, 48, 64) and np.isfinite(out).all() and 0 <= out.min() and out.max() <= 1
     np.testing.assert_array_equal(out[2], ep.masks[2])  # key frames keep the annotator's alpha
     assert seen and max(seen) == 6  # frames 2..5 forward, then 2..0 backward: every frame visited
+
+
+def test_matanyone_hook_plumbing(tmp_path: Path, monkeypatch) -> None:
+    """The hook's own work (frames and first-frame mask written, the alpha video read back, frames before
+    the first key frame run in reverse) against a stand-in package with MatAnyone's public call shape.
+
+    The stand-in is not MatAnyone (which users install themselves and afp never ships): its
+    ``process_video`` writes, for every input frame, the given mask shifted right by the frame number,
+    so the test can tell order and direction apart.
+    """
+    pkg = tmp_path / "fake_site" / "matanyone"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text('''
+import cv2, numpy as np
+from pathlib import Path
+class InferenceCore:
+    def __init__(self, path):
+        self.path = path
+    def process_video(self, input_path, mask_path, output_path, **kw):
+        frames = sorted(Path(input_path).glob("*.png"))
+        mask = cv2.imread(str(mask_path), cv2.IMREAD_GRAYSCALE)
+        out = Path(output_path); out.mkdir(parents=True, exist_ok=True)
+        h, w = mask.shape
+        vw = cv2.VideoWriter(str(out / "pha.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (w, h))
+        for i, _ in enumerate(frames):
+            vw.write(cv2.cvtColor(np.roll(mask, i, axis=1), cv2.COLOR_GRAY2BGR))
+        vw.release()
+        return str(out / "fgr.avi"), str(out / "pha.avi")
+''')
+    monkeypatch.syspath_prepend(str(pkg.parent))
+    monkeypatch.delitem(sys.modules, "matanyone", raising=False)  # and removed again after the test
+    from afp.annotate.propagate import MatAnyonePropagator
+
+    frames = np.zeros((6, 32, 48, 3), np.uint8)
+    key = np.zeros((32, 48), np.float32)
+    key[8:24, 10:20] = 1.0
+    prop = make_propagator("matanyone", RandomWalkerSegmenter(), checkpoint=str(tmp_path / "ckpt.pth"))
+    assert isinstance(prop, MatAnyonePropagator)
+    out = prop.propagate(lambda i: frames[i], 6, {2: KeyFrame(key, ())})
+    assert out.shape == (6, 32, 48)
+    np.testing.assert_array_equal(out[2], key)
+    for t in (3, 5):  # forward from the key frame: shifted by t - 2
+        assert iou(out[t], np.roll(key, t - 2, axis=1)) > 0.9
+    assert iou(out[0], np.roll(key, 2, axis=1)) > 0.9  # backward: frame 0 is 2 steps from the key frame
+    sys.modules.pop("matanyone", None)

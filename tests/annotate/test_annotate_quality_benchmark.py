@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from test_annotate_sources import make_lerobot_dataset
+from annotate_helpers import make_lerobot_dataset
 
 from afp.annotate.synthetic import make_episode
 from afp.mask_store import MaskStore
@@ -31,7 +31,7 @@ def test_synthetic_run_scores_propagation_above_copying(tmp_path: Path) -> None:
     out = tmp_path / "q.json"
     assert bench.main(["--episodes", "2", "--frames", "12", "--size", "64x80",
                        "--backends", "random-walker+flow,random-walker+copy,sam2+flow", "--json", str(out),
-                       "--markdown", str(tmp_path / "q.md")]) == 0
+                       "--markdown", str(tmp_path / "q.md"), "--png", str(tmp_path / "q.png")]) == 0
     rows = {r["backend"]: r for r in json.loads(out.read_text())["rows"]}
     flow, copy = rows["random-walker+flow"], rows["random-walker+copy"]
     assert flow["episodes"] == 2 and flow["frames"] == 24
@@ -39,6 +39,9 @@ def test_synthetic_run_scores_propagation_above_copying(tmp_path: Path) -> None:
     assert 0 < flow["soft_iou"] <= 1 and flow["seconds_per_frame"] > 0
     assert rows["sam2+flow"]["note"].startswith("unavailable") and "checkpoint" in rows["sam2+flow"]["note"]
     assert "| random-walker+flow |" in (tmp_path / "q.md").read_text()
+    from PIL import Image
+
+    assert Image.open(tmp_path / "q.png").size[1] > 4 * 64  # image, truth and the two available backends
 
 
 def test_dataset_and_mask_store_input(tmp_path: Path) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import iou
+from annotate_helpers import iou
 
 from afp.annotate.segment import (GrabCutSegmenter, RandomWalkerSegmenter, Sam2Segmenter, SegmenterError,
                                   make_segmenter, seed_labels)

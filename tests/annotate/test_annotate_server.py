@@ -6,52 +6,17 @@ import json
 import os
 import subprocess
 import sys
-import threading
 import time
-import urllib.error
 import urllib.request
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import iou
+from annotate_helpers import Client, iou
 from PIL import Image
 
-from afp.annotate.launch import LaunchOptions, create_app
-from afp.annotate.server import MAX_BODY, PathRefused, make_server, safe_path, url_of
+from afp.annotate.server import MAX_BODY, PathRefused, safe_path
 from afp.annotate.synthetic import prompt_points
-
-
-class Client:
-    def __init__(self, source: Path, out: Path, **kw) -> None:
-        self.app = create_app(LaunchOptions(source=source, out=out, **kw))
-        self.server = make_server(self.app, port=0)
-        self.url = url_of(self.server)
-        threading.Thread(target=self.server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True).start()
-
-    def close(self) -> None:
-        self.server.shutdown()
-        self.server.server_close()
-
-    def raw(self, path: str, body: bytes | None = None, headers: dict | None = None) -> tuple[int, bytes, str]:
-        req = urllib.request.Request(self.url + path.lstrip("/"), data=body, headers=headers or {})
-        try:
-            with urllib.request.urlopen(req, timeout=60) as r:
-                return r.status, r.read(), r.headers.get("Content-Type", "")
-        except urllib.error.HTTPError as e:
-            return e.code, e.read(), e.headers.get("Content-Type", "")
-
-    def get(self, path: str) -> dict:
-        status, body, _ = self.raw(path)
-        data = json.loads(body)
-        data["_status"] = status
-        return data
-
-    def post(self, path: str, obj: dict) -> dict:
-        status, body, _ = self.raw(path, json.dumps(obj).encode(), {"Content-Type": "application/json"})
-        data = json.loads(body)
-        data["_status"] = status
-        return data
 
 
 @pytest.fixture()

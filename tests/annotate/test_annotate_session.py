@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import iou
+from annotate_helpers import iou
 from PIL import Image
 
 from afp.annotate import export as export_mod

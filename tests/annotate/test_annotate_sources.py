@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from annotate_helpers import make_lerobot_dataset
 from PIL import Image
 
 from afp.annotate.sources import FolderSource, LeRobotInfo, SourceError, open_source
@@ -72,29 +73,6 @@ def test_video_source(tmp_path: Path, episode) -> None:
     bad.write_bytes(b"\x00" * 100)
     with pytest.raises(SourceError):
         open_source(bad)
-
-
-def make_lerobot_dataset(root: Path, episodes: list[np.ndarray]) -> Path:
-    """A real LeRobot v3 dataset (image features, no video encoding) with two cameras."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    h, w = episodes[0].shape[1:3]
-    feats = {
-        "observation.images.front": {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
-        "observation.images.wrist": {"dtype": "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": None},
-        "action": {"dtype": "float32", "shape": (2,), "names": None},
-    }
-    ds = LeRobotDataset.create("local/afp_annotate_test", fps=10, features=feats, root=root, use_videos=False,
-                                video_backend="pyav")
-    for frames in episodes:
-        for f in frames:
-            ds.add_frame({"observation.images.front": f, "observation.images.wrist": 255 - f,
-                          "observation.state": np.zeros(2, np.float32), "action": np.zeros(2, np.float32),
-                          "task": "pick the red disk"})
-        ds.save_episode()
-    ds.finalize()
-    return root
 
 
 def test_lerobot_episode_and_camera(tmp_path: Path, episode) -> None:

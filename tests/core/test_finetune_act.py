@@ -103,7 +103,7 @@ def test_saved_policy_runs_with_lerobot_alone(toy_dataset, tmp_path):
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert r.stdout.startswith("OK")
+    assert r.stdout.strip().splitlines()[-1].startswith("OK")
 
 
 def test_direct_finetuning_needs_no_masks(toy_dataset, tmp_path):

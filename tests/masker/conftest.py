@@ -38,3 +38,9 @@ def lerobot_feature_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def lerobot_store_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_lerobot(tmp_path_factory.mktemp("lr_store") / "ds", episodes=3, n_frames=7, size=(40, 56),
                          cameras=("front",), masks="store", seed=5)
+
+
+@pytest.fixture(scope="session")
+def lerobot_video_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_lerobot(tmp_path_factory.mktemp("lr_video") / "ds", episodes=2, n_frames=5, size=(32, 48),
+                         cameras=("top",), masks="feature", seed=6, video=True)

@@ -72,6 +72,7 @@ def _cfg(root: Path, out: Path, max_steps: int):
         "preset=small", "model.text_encoder=hashing", "model.num_frames=2", f"data.root={root}", "data.short_side=24",
         "data.val_fraction=0", "batch_size=2", "epochs=3", f"max_steps={max_steps}", f"out_dir={out}", "progress=false",
         "lr=1e-3", "lr_backbone=1e-3", "bn_recalibration_batches=0", "lr_drop_epochs=[1]", "log_every=1",
+        "keep_checkpoints=2",
     ])
 
 
@@ -88,6 +89,8 @@ def test_resume_is_exact(tmp_path: Path, paper_root: Path):
         torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
     log = [json.loads(x) for x in (tmp_path / "part" / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log if r["kind"] == "train"] == [1, 2, 3, 4, 5]
+    # Epoch-end checkpoints at steps 2 and 4 plus the final one at 5: only the newest two are kept.
+    assert sorted(p.name for p in (tmp_path / "full" / "checkpoints").iterdir()) == ["step_0000004", "step_0000005"]
 
 
 def test_resume_with_a_different_model_is_refused(tmp_path: Path, paper_root: Path):

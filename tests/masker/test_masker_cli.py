@@ -72,9 +72,14 @@ def test_train_predict_show_chain(tmp_path: Path, lerobot_feature_root: Path, le
         assert im.n_frames == 7
 
 
-def test_predict_into_dataset_copy(tmp_path: Path, lerobot_store_root: Path, paper_root: Path):
+def test_predict_into_dataset_copy(tmp_path: Path, lerobot_store_root: Path, lerobot_video_root: Path, paper_root: Path):
     run = tmp_path / "run"
     assert _train(paper_root, run).exit_code == 0
+    # A video dataset (decoded with pyav): masks for every frame at the camera's resolution.
+    res = runner.invoke(masks_app, ["predict", "--model", str(run), "--dataset", str(lerobot_video_root), "--out",
+                                    str(tmp_path / "vstore"), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert MaskStore(tmp_path / "vstore").read_episode(1)["top"].shape == (5, 32, 48)
     copy = tmp_path / "copy"
     res = runner.invoke(masks_app, ["predict", "--model", str(run), "--dataset", str(lerobot_store_root), "--out",
                                     str(tmp_path / "store"), "--write-dataset", str(copy), "--no-progress"])

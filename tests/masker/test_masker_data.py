@@ -75,6 +75,16 @@ def test_lerobot_with_mask_store(lerobot_store_root: Path, tmp_path: Path):
         read_source(lerobot_store_root, mask_store=tmp_path / "nowhere")
 
 
+def test_lerobot_video_dataset(lerobot_video_root: Path):
+    eps = read_source(lerobot_video_root)
+    assert [(e.episode_index, e.n_frames) for e in eps] == [(0, 5), (1, 5)]
+    img, mask = eps[1].load(4)
+    frames, masks, _ = synthetic_episode(5, 32, 48, seed=6 * 1000 + 1 * 10 + 0, target="green")
+    torch.testing.assert_close(mask, torch.from_numpy(masks[4]))  # masks are exact (parquet float32)
+    err = (img - torch.from_numpy(frames[4]).permute(2, 0, 1).float() / 255).abs().mean()
+    assert err < 0.06  # frames went through a lossy video codec
+
+
 def test_lerobot_without_masks_is_refused(tmp_path: Path):
     from afp.masker.synthetic import write_lerobot
 

@@ -127,3 +127,23 @@ def test_bad_configs_are_named():
         model(torch.rand(1, 2, 1, 32, 32), _text(1))
     with pytest.raises(ValueError, match="text must be"):
         model(torch.rand(1, 2, 3, 32, 32), torch.rand(1, 7))
+
+
+def test_imagenet_weights_are_used_only_from_the_local_cache(tmp_path, monkeypatch: pytest.MonkeyPatch):
+    from pathlib import Path
+
+    from torchvision.models import MobileNet_V3_Large_Weights, mobilenet_v3_large
+
+    from afp.masker.backbone import MobileNetV3Pyramid
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch_home"))
+    assert "not in the local torch hub cache" in MobileNetV3Pyramid(1.0, pretrained=True).weights_source
+    torch.manual_seed(1)
+    reference = mobilenet_v3_large(weights=None, dilated=True)
+    cache = tmp_path / "torch_home" / "hub" / "checkpoints"
+    cache.mkdir(parents=True)
+    torch.save(reference.state_dict(), cache / Path(MobileNet_V3_Large_Weights.IMAGENET1K_V1.url).name)
+    net = MobileNetV3Pyramid(1.0, pretrained=True)
+    assert net.weights_source.startswith("ImageNet")
+    torch.testing.assert_close(net.features[16][0].weight, reference.features[16][0].weight)
+    assert "no ImageNet weights for width 0.5" in MobileNetV3Pyramid(0.5, pretrained=True).weights_source

@@ -63,3 +63,37 @@ def test_cache_encodes_each_instruction_once_and_persists(tmp_path):
     again = CachedTextEncoder(inner2, tmp_path / "cache.safetensors")
     torch.testing.assert_close(again.encode(["ccc"]), second[2:])
     assert inner2.calls == []
+
+
+def _tiny_clip(folder):
+    """A randomly initialised CLIP text tower + a character-level CLIP tokenizer, saved like a hub copy."""
+    import json
+
+    from transformers import CLIPTextConfig, CLIPTextModelWithProjection, CLIPTokenizer
+
+    vocab = {c: i for i, c in enumerate("abcdefghijklmnopqrstuvwxyz")}
+    vocab.update({c + "</w>": len(vocab) + i for i, c in enumerate("abcdefghijklmnopqrstuvwxyz")})
+    vocab["<|startoftext|>"], vocab["<|endoftext|>"] = len(vocab), len(vocab) + 1
+    folder.mkdir(parents=True)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    tok = CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"))
+    cfg = CLIPTextConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                         num_attention_heads=2, projection_dim=24, max_position_embeddings=77,
+                         bos_token_id=vocab["<|startoftext|>"], eos_token_id=vocab["<|endoftext|>"],
+                         pad_token_id=vocab["<|endoftext|>"])
+    torch.manual_seed(0)
+    CLIPTextModelWithProjection(cfg).save_pretrained(folder)
+    tok.save_pretrained(folder)
+    return folder
+
+
+def test_clip_loads_from_a_local_copy(monkeypatch: pytest.MonkeyPatch, tmp_path):
+    monkeypatch.setenv("AFP_CLIP_PATH", str(_tiny_clip(tmp_path / "clip")))
+    enc = build_text_encoder("clip")
+    assert enc.name == "clip" and enc.dim == 24  # width read from the checkpoint's projection_dim
+    e = enc.encode(["pick up the cube", "open the drawer", "pick up the cube"])
+    assert e.shape == (3, 24)
+    torch.testing.assert_close(e.norm(dim=-1), torch.ones(3))
+    torch.testing.assert_close(e[0], e[2])
+    assert not torch.allclose(e[0], e[1])

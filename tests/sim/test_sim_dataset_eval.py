@@ -151,3 +151,21 @@ def test_eval_names_bad_inputs(tmp_path):
     assert r.exit_code == 1 and "no evaluation loader" in r.output
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "juggle"])
     assert r.exit_code == 2 and "unknown task" in r.output
+
+
+def test_afp_finetune_trains_on_collected_data_and_eval_runs_the_result(dataset, tmp_path):
+    """The benchmark loop end to end: sim demos + GT masks -> `afp finetune` (AFP loss on) -> `afp sim eval`."""
+    from afp.config import load_config
+    from afp.trainer import finetune
+
+    out, _ = dataset
+    sets = ["policy.dim_model=32", "policy.n_heads=4", "policy.dim_feedforward=64", "policy.n_encoder_layers=1",
+            "policy.chunk_size=4", "policy.n_action_steps=4", "afp.lam=1", "log_every=1", "save_every=2"]  # fmt: skip
+    cfg = load_config(options={"adapter": "act", "dataset": str(out), "masks": str(out / "afp_masks"), "output_dir": str(tmp_path / "run"),
+                               "steps": 2, "batch_size": 2}, sets=sets)  # fmt: skip
+    res = finetune(cfg, progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert rows and all(r["empty_mask_samples"] == 0 and np.isfinite(r["afp_loss"]) for r in rows)
+    r = CliRunner().invoke(app, ["eval", "--policy", str(res.policy_dir), "--task", "lift", "--episodes", "1", "--horizon", "4", "--out", str(tmp_path / "eval")])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"] == 1

@@ -242,7 +242,15 @@ async function propagate() {
   finally { ui.busy = false; $("propagate").disabled = false; }
 }
 
+async function flushInstruction() {
+  if (insTimer === null) return;
+  clearTimeout(insTimer);
+  insTimer = null;
+  await edit(() => api("/api/instruction", { text: $("instruction").value }));
+}
+
 async function save() {
+  await flushInstruction();  // text typed just before Save must be in the saved task_description.txt
   setStatus("saving…");
   const data = await edit(() => api("/api/save", { mask_store: $("to-store").checked }));
   if (data && data.saved) {
@@ -265,7 +273,7 @@ function addLayer(ev) {
 let insTimer = null;
 function onInstruction() {
   clearTimeout(insTimer);
-  insTimer = setTimeout(() => edit(() => api("/api/instruction", { text: $("instruction").value })), 400);
+  insTimer = setTimeout(() => { insTimer = null; edit(() => api("/api/instruction", { text: $("instruction").value })); }, 400);
 }
 
 function onKey(e) {

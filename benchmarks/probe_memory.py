@@ -1,0 +1,130 @@
+"""Peak memory of attention capture: the row probe vs full eager L x L capture, on CPU.
+
+Each layer computes its attention output and a-bar for ``--rows`` query rows over ``--cols`` image keys,
+then one backward runs through everything (capture must keep gradients):
+
+- ``eager``: the layer materialises softmax(q k^T / sqrt(d) + mask) as a [B, H, L, L] tensor (what
+  ``attn_implementation="eager"`` + ``output_attentions=True`` does) and a-bar is read from its rows;
+- ``probe``: the layer runs fused SDPA, and a-bar comes from :func:`afp.attention_probe.probe_attention`
+  (only [B, H, rows, L]).
+
+A third run, ``none`` (fused attention, no capture), is the baseline both captures add to; the
+capture-only ratio compares what each adds above it. Two measurements, each method in a fresh subprocess: (1) bytes autograd saves for backward (exact, from
+``torch.autograd.graph.saved_tensors_hooks``), (2) peak resident memory above the process's level before
+the run (``ru_maxrss``). Printed with the ratio eager / probe.
+
+    python benchmarks/probe_memory.py [--length 600 --batch 2 --heads 8 --dim 64 --layers 12 --rows 16 --cols 512]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing as mp
+import resource
+import sys
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+
+def _rss_now_kib() -> int:
+    with open("/proc/self/statm") as f:
+        pages = int(f.read().split()[1])
+    return pages * (resource.getpagesize() // 1024)
+
+
+def _run(method: str, args: dict, queue: "mp.Queue") -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from afp.attention_probe import causal_row_mask, probe_attention
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    b, h, length, d, layers = args["batch"], args["heads"], args["length"], args["dim"], args["layers"]
+    rows = torch.arange(length - args["rows"], length)  # action rows at the end, as in OpenVLA/SmolVLA
+    cols = torch.arange(1, 1 + args["cols"])  # image tokens after BOS
+    causal = torch.tril(torch.ones(length, length, dtype=torch.bool))
+    weights = [torch.randn(3, d * h, d * h) / math.sqrt(d * h) for _ in range(layers)]
+    for w in weights:
+        w.requires_grad_(True)
+    x0 = torch.randn(b, length, d * h)
+    saved = {"bytes": 0}
+
+    def pack(t: torch.Tensor) -> torch.Tensor:
+        saved["bytes"] += t.numel() * t.element_size()
+        return t
+
+    base_rss = _rss_now_kib()
+    with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        x, abars = x0, []
+        for w in weights:
+            q, k, v = (torch.matmul(x, w[i]).view(b, length, h, d).transpose(1, 2) for i in range(3))
+            if method == "eager":
+                scores = (q @ k.transpose(-1, -2)) / math.sqrt(d)
+                probs = torch.softmax(scores.masked_fill(~causal, float("-inf")), dim=-1)  # [B, H, L, L]
+                out = probs @ v
+                abars.append(probs[:, :, rows][..., cols].mean(dim=(1, 2)))
+            else:
+                out = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+                if method == "probe":
+                    mask = causal_row_mask(rows, length)
+                    abars.append(probe_attention(q, k, rows, cols, mask=mask).attention)
+                else:  # "none": fused attention, no capture (the baseline both captures add to)
+                    abars.append(out.new_ones(b, len(cols)) + 0 * out.mean())
+            x = x + out.transpose(1, 2).reshape(b, length, h * d)
+        abar = torch.stack(abars).mean(0)
+        target = torch.softmax(torch.randn_like(abar), -1)
+        loss = x.square().mean() + ((abar / abar.sum(-1, keepdim=True) - target) ** 2).sum()
+    loss.backward()
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss
+    queue.put({"method": method, "saved_bytes": saved["bytes"], "peak_rss_bytes": max(0, peak_kib) * 1024,
+               "abar_sum": float(abar.detach().sum())})
+
+
+def measure(method: str, args: dict) -> dict:
+    ctx = mp.get_context("spawn")
+    q: mp.Queue = ctx.Queue()
+    p = ctx.Process(target=_run, args=(method, args, q))
+    p.start()
+    p.join()
+    if p.exitcode != 0:
+        raise RuntimeError(f"the {method} measurement failed (exit code {p.exitcode}); see its traceback above")
+    return q.get()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--length", type=int, default=600)
+    ap.add_argument("--batch", type=int, default=2)
+    ap.add_argument("--heads", type=int, default=8)
+    ap.add_argument("--dim", type=int, default=64)
+    ap.add_argument("--layers", type=int, default=12)
+    ap.add_argument("--rows", type=int, default=16)
+    ap.add_argument("--cols", type=int, default=512)
+    ap.add_argument("--json", type=Path)
+    args = vars(ap.parse_args())
+    out_path = args.pop("json")
+    if args["cols"] + 1 > args["length"] - args["rows"]:
+        ap.error("--cols must fit before the query rows (cols + 1 <= length - rows)")
+    res = {m: measure(m, args) for m in ("none", "eager", "probe")}
+    ratio_saved = res["eager"]["saved_bytes"] / res["probe"]["saved_bytes"]
+    ratio_rss = res["eager"]["peak_rss_bytes"] / max(1, res["probe"]["peak_rss_bytes"])
+    extra = {m: res[m]["saved_bytes"] - res["none"]["saved_bytes"] for m in ("eager", "probe")}
+    ratio_capture = extra["eager"] / max(1, extra["probe"])
+    print(f"L={args['length']} B={args['batch']} H={args['heads']} d={args['dim']} layers={args['layers']} "
+          f"rows={args['rows']} image cols={args['cols']} (CPU, 1 thread, forward + backward)")
+    for m in ("none", "eager", "probe"):
+        print(f"  {m:6s} saved for backward {res[m]['saved_bytes'] / 2**20:8.1f} MiB   "
+              f"peak RSS +{res[m]['peak_rss_bytes'] / 2**20:8.1f} MiB")
+    print(f"ratio eager/probe: saved-for-backward {ratio_saved:.2f}x, peak RSS {ratio_rss:.2f}x")
+    print(f"capture alone (above 'none', fused attention without capture): eager +{extra['eager'] / 2**20:.1f} MiB, "
+          f"probe +{extra['probe'] / 2**20:.1f} MiB -> {ratio_capture:.1f}x")
+    if out_path:
+        out_path.write_text(json.dumps({"args": args, "results": res, "ratio_saved": ratio_saved,
+                                        "ratio_peak_rss": ratio_rss, "ratio_capture_only": ratio_capture}, indent=2))
+
+
+if __name__ == "__main__":
+    main()
