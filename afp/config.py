@@ -42,6 +42,12 @@ class AFPConfig(_Strict):
     eps: float = Field(0.01, ge=0, description="samples whose pooled mask sums below eps are left out")
     detach_normaliser: bool = False
 
+    @field_validator("mode", mode="before")
+    @classmethod
+    def _yaml_off(cls, v: Any) -> Any:
+        # YAML 1.1 reads a bare `off` as False; `mode: off` must mean what it says.
+        return "off" if v is False else v
+
     @property
     def active(self) -> bool:
         return self.mode != "off" and self.lam > 0

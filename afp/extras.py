@@ -18,7 +18,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "motus": ("transformers",),
     "sim": ("robosuite", "mujoco"),
     "masker": ("torchvision", "transformers"),
-    "annotate": ("scipy", "skimage"),
+    "annotate": ("skimage", "cv2"),
     "dev": ("pytest", "hypothesis"),
 }
 

@@ -245,7 +245,9 @@ def _recording_mixed_attention(inner: Callable[..., torch.Tensor], layer: nn.Mod
     heads = int(layer.num_heads)
 
     def wrapper(q_cat: torch.Tensor, k_cat: torch.Tensor, v_cat: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        if q_cat.shape[1] == total:  # the joint [video | action] call (not the cached-inference paths)
+        # The joint call (not the cached-inference paths). A checkpoint recompute runs this again: it must
+        # save the same tensors, and LayerProbes.add ignores the second record.
+        if q_cat.shape[1] == total:
             b, s, _ = q_cat.shape
             q = q_cat.view(b, s, heads, -1).transpose(1, 2)
             k = k_cat.view(b, k_cat.shape[1], heads, -1).transpose(1, 2)

@@ -435,7 +435,7 @@ def _hook_joint_attention(attn: nn.Module, idx: int, record: LayerProbes, seg_ro
 
     def post(m: nn.Module, _args: tuple, _kwargs: dict, _out: Any) -> None:
         aq, ak = cache.get("action_q"), cache.get("action_k")
-        if aq is None or "k_video" not in cache:
+        if aq is None or "k_video" not in cache:  # a call without action tokens
             return  # a call without action tokens (e.g. video/understanding-only inference)
         b, s = cache["x"].shape[:2]
         n = int(m.num_heads)

@@ -349,9 +349,8 @@ class OpenVLAAdapter:
         grid = getattr(getattr(feat, "patch_embed", None), "grid_size", None)
         if grid is not None:
             return int(grid[0]), int(grid[1])
-        size = int(model.config.image_sizes[0])
-        n = int(math.isqrt(256 if size == 224 else (size // 14) ** 2))
-        return n, n
+        side = int(model.config.image_sizes[0]) // 14  # DINOv2/SigLIP patch 14: 224 px -> 16 x 16
+        return side, side
 
     def _image_size(self, model: nn.Module) -> int:
         sizes = getattr(model.config, "image_sizes", None) or [getattr(model.config, "image_size", 224)]
@@ -667,6 +666,8 @@ def _hook_llama_attention(attn: nn.Module, layer_idx: int, record: LayerProbes, 
         mask = causal_row_mask(rows, k.shape[2], key_padding)
         res = probe_attention(q, k, rows, cols, mask=mask, scale=getattr(attn, "scaling", None),
                               rows_already_selected=True)
+        # Under gradient checkpointing this also runs in the backward recompute (the recompute must save
+        # the same tensors as the forward did); LayerProbes.add ignores that second call.
         record.add(res.attention, layer_idx)
 
     return [

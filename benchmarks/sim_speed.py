@@ -14,7 +14,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 
 def _steps_per_s(env, task, steps: int, seed: int, render=None, setting: str = "ood") -> tuple[float, float]:

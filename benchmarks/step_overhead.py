@@ -26,8 +26,14 @@ from afp.data import MaskedLeRobotDataset, load_metadata
 from afp.mask_store import mask_feature_key
 from afp.toydata import ToySpec, build_toy_dataset
 
-TINY = {
+# Offline tiny builds of the real architectures (no hub here); pass --policy '{}' JSON to change sizes.
+TINY: dict[str, dict] = {
     "act": {},
+    "smolvla": {"tiny": True},
+    "pi05": {"tiny": True},
+    "fastwam": {"tiny": True},
+    "openvla": {},
+    "motus": {},
 }
 
 
@@ -71,7 +77,7 @@ def run_step(adapter, policy, raw, params, mode: str, lam: float) -> None:
     else:
         w = afp.pool_mask_to_grid(masks, out.grid).to(out.attention.device)
         afp.afp_backward(out.action_loss, afp.afp_loss(out.attention, w), params, lam=lam, mode=mode)
-    for p in params:
+    for _, p in params:
         p.grad = None
 
 

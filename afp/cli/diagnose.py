@@ -38,7 +38,7 @@ def diagnose_cmd(
     from afp.diagnose.run import diagnose, format_table
     from afp.plugins import AdapterUnavailableError, UnknownAdapterError
 
-    console = Console()
+    console = Console(soft_wrap=True)
     try:
         report = diagnose(adapter, _pairs(policy, "policy"), _pairs(data, "data"), out, masks=masks, frames=frames,
                           seed=seed, batch_size=batch_size, log=lambda m: console.print(m))

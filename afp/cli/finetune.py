@@ -38,7 +38,7 @@ def finetune_cmd(
     from afp.plugins import AdapterUnavailableError, UnknownAdapterError
     from afp.trainer import TrainingError, finetune
 
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)
     options = {"adapter": adapter, "dataset": dataset, "masks": masks, "output_dir": str(output_dir) if output_dir else None,
                "pretrained": pretrained, "steps": steps, "batch_size": batch_size, "seed": seed, "device": device}
     saved = (output_dir / "config.yaml") if (resume and output_dir and config is None) else None

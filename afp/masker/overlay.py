@@ -1,7 +1,7 @@
 """Overlay strips and animations of predicted masks on their frames (``afp masks show``).
 
-The mask tints the frame red with opacity proportional to the relevance, so graded masks stay graded
-in the picture; one row per camera, ``n`` evenly spaced frames per row. The animation (GIF) shows
+Irrelevant regions are dimmed and relevant ones tinted cyan, both in proportion to the relevance, so
+graded masks stay graded in the picture (a colour tint alone is lost on objects of that colour); one row per camera, ``n`` evenly spaced frames per row. The animation (GIF) shows
 every frame of the episode side by side across cameras.
 """
 
@@ -15,22 +15,32 @@ import torch
 from afp.mask_store import MaskStore, camera_short_name
 from afp.masker.sources import episode_bounds, open_lerobot
 
-TINT = np.array([255, 40, 40], np.float32)
+TINT = np.array([0, 230, 255], np.float32)
 
 
-def overlay(image: torch.Tensor, mask: torch.Tensor, strength: float = 0.6) -> np.ndarray:
+def overlay(image: torch.Tensor, mask: torch.Tensor, strength: float = 0.35, dim: float = 0.35) -> np.ndarray:
     """``image [3, H, W]`` in [0, 1], ``mask [h, w]`` in [0, 1] -> ``[H, W, 3]`` uint8."""
     img = image.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0
     if tuple(mask.shape) != tuple(img.shape[:2]):
         mask = torch.nn.functional.interpolate(mask[None, None].float(), size=img.shape[:2], mode="bilinear",
                                                align_corners=False)[0, 0]
-    a = mask.clamp(0, 1).numpy()[..., None] * strength
-    return (img * (1 - a) + TINT * a).round().astype(np.uint8)
+    m = mask.clamp(0, 1).numpy()[..., None]
+    lit = img * (dim + (1 - dim) * m)
+    a = m * strength
+    return (lit * (1 - a) + TINT * a).clip(0, 255).round().astype(np.uint8)
+
+
+def _upscale(arr: np.ndarray, factor: int) -> np.ndarray:
+    return arr if factor == 1 else arr.repeat(factor, axis=0).repeat(factor, axis=1)
 
 
 def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int, out: str | Path, *,
-                 n: int = 8, gif: bool = True, repo_id: str | None = None) -> list[Path]:
-    """Write ``out`` (PNG strip) and, with ``gif``, ``out`` with suffix ``.gif``; returns the written paths."""
+                 n: int = 8, gif: bool = True, repo_id: str | None = None, min_height: int = 128) -> list[Path]:
+    """Write ``out`` (PNG strip) and, with ``gif``, ``out`` with suffix ``.gif``; returns the written paths.
+
+    Small camera images (simulation renders are often 64-128 px) are enlarged by an integer factor
+    (nearest neighbour, so pixels stay honest) until a frame is at least ``min_height`` tall.
+    """
     from PIL import Image
 
     store = MaskStore(store_path)
@@ -46,6 +56,8 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
     length = stop - start
     pick = sorted({round(i * (length - 1) / max(n - 1, 1)) for i in range(min(n, length))})
     items = {i: ds[start + i] for i in range(length)} if gif else {i: ds[start + i] for i in pick}
+    frame_h = min(int(items[pick[0]][k].shape[-2]) for k in cams)
+    factor = max(1, -(-min_height // frame_h))
     rows = []
     for k in cams:
         m = masks[camera_short_name(k)]
@@ -54,7 +66,7 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
     rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(np.concatenate(rows, axis=0)).save(out)
+    Image.fromarray(_upscale(np.concatenate(rows, axis=0), factor)).save(out)
     written = [out]
     if gif:
         frames = []
@@ -62,7 +74,7 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
             tiles = [overlay(items[i][k], masks[camera_short_name(k)][i]) for k in cams]
             h = max(t.shape[0] for t in tiles)
             tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
-            frames.append(Image.fromarray(np.concatenate(tiles, axis=1)))
+            frames.append(Image.fromarray(_upscale(np.concatenate(tiles, axis=1), factor)))
         g = out.with_suffix(".gif")
         frames[0].save(g, save_all=True, append_images=frames[1:], duration=max(20, int(1000 / ds.fps)), loop=0)
         written.append(g)

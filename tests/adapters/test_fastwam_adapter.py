@@ -76,6 +76,7 @@ def test_probe_equals_full_softmax_rows_with_gradients(adapter, policy, batch):
         refs.append(probs[:, :, rows][..., cols].mean(dim=(1, 2)))
     ref = torch.stack(refs)
     diff = (ref - out.layer_attention).abs().max().item()
+    print(f"fastwam probe vs eager: max abs diff {diff:.3g}")
     assert diff < 1e-5, diff
     w = pool_mask_to_grid({c: batch_mask for c, batch_mask in _masks(adapter, policy).items()}, out.grid)
     params = [p for n, p in adapter.trainable_parameters(policy) if "blocks.action.self_attn.q" in n][:2]

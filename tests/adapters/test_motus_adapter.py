@@ -97,6 +97,7 @@ def test_probe_equals_full_softmax_of_the_joint_attention(adapter, policy):
         refs.append(probs[:, :, rows][..., grid.key_indices()].mean(dim=(1, 2)))
     ref = torch.stack(refs)
     diff = (ref - out.layer_attention).abs().max().item()
+    print(f"motus probe vs eager: max abs diff {diff:.3g}")
     assert diff < 1e-5, diff
     raw = raw_batch(adapter, policy, (0, 5))
     w = pool_mask_to_grid({c: raw["observation.afp_mask." + c.split(".")[-1]] for c in adapter.camera_keys(policy)}, grid)

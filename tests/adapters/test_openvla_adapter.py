@@ -122,6 +122,7 @@ def test_probe_capture_equals_eager_attention_with_gradients(adapter, policy):
         layers.append(sel[..., cols].mean(dim=(1, 2)))
     ref = torch.stack(layers)
     diff = (ref - out.layer_attention).abs().max().item()
+    print(f"openvla probe vs eager: max abs diff {diff:.3g}")
     assert diff < 1e-5, diff
     g_ref = torch.autograd.grad(afp_loss(ref.mean(0), w).loss, lora_b)
     for a, b in zip(g_probe, g_ref):
@@ -150,6 +151,26 @@ def test_capture_leaves_no_hooks_even_after_an_error(adapter, policy):
     assert hooks() == before
     assert len(decoder_layers(unwrap(policy))) == 2
     assert adapter.probed_layers(policy) == [0, 1]
+
+
+def test_gradient_checkpointing_records_each_layer_once(adapter):
+    """With HF gradient checkpointing the backward recomputes every layer; only forward calls count."""
+    from afp_adapters.openvla import unwrap
+
+    pol = adapter.build_policy(toy_meta(), {})
+    batch = adapter.preprocess(pol, raw_batch(adapter, pol))
+    ref = adapter.forward(pol, batch)
+    lm = unwrap(pol).language_model
+    lm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+    lm.train()
+    try:
+        out = adapter.forward(pol, batch)
+        assert out.layer_attention.shape[0] == 2
+        (out.action_loss + out.attention.sum()).backward()
+        assert torch.allclose(out.attention, ref.attention, atol=1e-6)
+        assert any(p.grad is not None and float(p.grad.abs().sum()) > 0 for _, p in adapter.trainable_parameters(pol))
+    finally:
+        lm.gradient_checkpointing_disable()
 
 
 def test_bad_batch_names_what_is_missing(adapter, policy):

@@ -23,3 +23,11 @@ def test_validation_errors_name_each_field():
         load_config(options={"adapter": "act", "dataset": "d", "steps": 0}, sets=["afp.mode=sideways", "bogus=1"])
     text = format_validation_error(e.value)
     assert "steps" in text and "afp.mode" in text and "bogus" in text
+
+
+def test_yaml_off_means_off(tmp_path):
+    cfg = load_config(options={"adapter": "act", "dataset": "d"}, sets=["afp.mode=off"])
+    assert cfg.afp.mode == "off" and not cfg.afp.active
+    p = tmp_path / "run.yaml"
+    p.write_text("adapter: act\ndataset: d\nafp:\n  mode: off\n")
+    assert load_config(p).afp.mode == "off"

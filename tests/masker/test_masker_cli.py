@@ -67,7 +67,7 @@ def test_train_predict_show_chain(tmp_path: Path, lerobot_feature_root: Path, le
     from PIL import Image
 
     with Image.open(png) as im:
-        assert im.size == (4 * 56, 40)
+        assert im.size == (4 * 56 * 4, 40 * 4)  # 40 px frames enlarged x4 to reach the 128 px minimum
     with Image.open(png.with_suffix(".gif")) as im:
         assert im.n_frames == 7
 
