@@ -40,6 +40,8 @@ __all__ = [
     "probe_attention_rows",
     "causal_row_mask",
     "in_backward",
+    "outside_checkpoint",
+    "check_capture_has_grad",
 ]
 
 
@@ -260,6 +262,32 @@ def in_backward() -> bool:
     """
     current = getattr(torch._C, "_current_graph_task_id", None)
     return current is not None and current() != -1
+
+
+def outside_checkpoint() -> "torch.autograd.graph.saved_tensors_hooks":
+    """Run a probe inside a gradient-checkpointed layer without changing what the checkpoint saves.
+
+    Non-reentrant checkpointing intercepts every tensor saved for backward in its region and demands that
+    the recompute saves the same number again; probe hooks only run in the forward pass (they are removed
+    before backward), so the probe's own saved tensors are kept as ordinary saved tensors instead
+    (``rows x L`` per layer, the probe's normal cost).
+    """
+    return torch.autograd.graph.saved_tensors_hooks(lambda t: t, lambda t: t)
+
+
+def check_capture_has_grad(attention: torch.Tensor, what: str) -> None:
+    """Fail loudly where captured attention silently lost its graph although gradients are on.
+
+    The usual cause is reentrant gradient checkpointing: it runs the layer's forward under ``no_grad`` and
+    recomputes it in backward, after the capture hooks are gone, so the AFP loss would get no gradient.
+    """
+    if torch.is_grad_enabled() and not attention.requires_grad:
+        raise RuntimeError(
+            f"{what}: the captured attention has no gradient, so the AFP loss cannot train anything. "
+            "If gradient checkpointing is on, use its non-reentrant form "
+            "(gradient_checkpointing_kwargs={'use_reentrant': False}); otherwise check that the attention "
+            "layers have trainable parameters."
+        )
 
 
 @dataclass

@@ -30,7 +30,7 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from torch import nn
 
-from afp.attention_probe import LayerProbes, probe_attention
+from afp.attention_probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
 from afp.extras import require_package
 from afp.lerobot_support import is_mask_key, make_config
 from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
@@ -206,6 +206,7 @@ class FastWAMAdapter:
                 loss, metrics = policy.forward(dict(batch))
             layer_att = rec.stacked()
             attention = layer_att.mean(dim=0)
+            check_capture_has_grad(attention, "fastwam")
             check_attention(attention, grid)
         else:
             loss, metrics = policy.forward(dict(batch))
@@ -245,14 +246,13 @@ def _recording_mixed_attention(inner: Callable[..., torch.Tensor], layer: nn.Mod
     heads = int(layer.num_heads)
 
     def wrapper(q_cat: torch.Tensor, k_cat: torch.Tensor, v_cat: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        # The joint call (not the cached-inference paths). A checkpoint recompute runs this again: it must
-        # save the same tensors, and LayerProbes.add ignores the second record.
-        if q_cat.shape[1] == total:
+        if q_cat.shape[1] == total:  # the joint [video | action] call (not the cached-inference paths)
             b, s, _ = q_cat.shape
             q = q_cat.view(b, s, heads, -1).transpose(1, 2)
             k = k_cat.view(b, k_cat.shape[1], heads, -1).transpose(1, 2)
             mask = attention_mask.to(device=q.device)
-            res = probe_attention(q, k, rows.to(q.device), cols.to(q.device), mask=mask)
+            with outside_checkpoint():
+                res = probe_attention(q, k, rows.to(q.device), cols.to(q.device), mask=mask)
             record.add(res.attention, idx)
         return inner(q_cat=q_cat, k_cat=k_cat, v_cat=v_cat, attention_mask=attention_mask)
 

@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from afp.attention_probe import LayerProbes, probe_attention
+from afp.attention_probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
 from afp.extras import require_package
 from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
 
@@ -369,6 +369,7 @@ class MotusAdapter:
                 out = policy.training_step(**inputs)
             layer_att = rec.stacked()
             attention = layer_att.mean(dim=0)
+            check_capture_has_grad(attention, "motus")
             check_attention(attention, grid)
         else:
             out = policy.training_step(**inputs)
@@ -434,6 +435,10 @@ def _hook_joint_attention(attn: nn.Module, idx: int, record: LayerProbes, seg_ro
         cache["k_video"] = out
 
     def post(m: nn.Module, _args: tuple, _kwargs: dict, _out: Any) -> None:
+        with outside_checkpoint():  # Motus checkpoints whole MoT layers (activation_checkpointing)
+            _probe(m)
+
+    def _probe(m: nn.Module) -> None:
         aq, ak = cache.get("action_q"), cache.get("action_k")
         if aq is None or "k_video" not in cache:  # a call without action tokens
             return  # a call without action tokens (e.g. video/understanding-only inference)

@@ -44,7 +44,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from afp.attention_probe import LayerProbes, causal_row_mask, probe_attention
+from afp.attention_probe import (
+    LayerProbes,
+    causal_row_mask,
+    check_capture_has_grad,
+    outside_checkpoint,
+    probe_attention,
+)
 from afp.extras import require_package
 from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
 
@@ -536,6 +542,7 @@ class OpenVLAAdapter:
                 out = lm(**mm, use_cache=False)
             layer_att = rec.stacked()
             attention = layer_att.mean(dim=0)
+            check_capture_has_grad(attention, "openvla")
             check_attention(attention, grid, rows.shape[0])
         else:
             out = lm(**mm, use_cache=False)
@@ -634,7 +641,8 @@ def _hook_llama_attention(attn: nn.Module, layer_idx: int, record: LayerProbes, 
 
     def on_q(_m: nn.Module, _inp: Any, out: torch.Tensor) -> None:
         idx = rows.unsqueeze(-1).expand(-1, -1, out.shape[-1])
-        cache["q"] = out.gather(1, idx)  # [B, R, H * d]
+        with outside_checkpoint():
+            cache["q"] = out.gather(1, idx)  # [B, R, H * d]
 
     def on_k(_m: nn.Module, _inp: Any, out: torch.Tensor) -> None:
         cache["k"] = out  # [B, L, Hk * d]
@@ -654,6 +662,10 @@ def _hook_llama_attention(attn: nn.Module, layer_idx: int, record: LayerProbes, 
         cache["pe"] = pe
 
     def on_attn(_m: nn.Module, _args: tuple, _kwargs: dict, _out: Any) -> None:
+        with outside_checkpoint():
+            _probe()
+
+    def _probe() -> None:
         q, k, (cos, sin) = cache.pop("q"), cache.pop("k"), cache.pop("pe")
         b, r = q.shape[:2]
         q = q.view(b, r, -1, head_dim).transpose(1, 2)
@@ -666,8 +678,6 @@ def _hook_llama_attention(attn: nn.Module, layer_idx: int, record: LayerProbes, 
         mask = causal_row_mask(rows, k.shape[2], key_padding)
         res = probe_attention(q, k, rows, cols, mask=mask, scale=getattr(attn, "scaling", None),
                               rows_already_selected=True)
-        # Under gradient checkpointing this also runs in the backward recompute (the recompute must save
-        # the same tensors as the forward did); LayerProbes.add ignores that second call.
         record.add(res.attention, layer_idx)
 
     return [

@@ -12,7 +12,7 @@ import logging
 import os
 from types import ModuleType
 
-from afp.extras import require_package
+from afp.extras import MissingExtraError, require_package
 
 SUPPORTED_BACKENDS = ("egl", "osmesa", "glfw")
 
@@ -40,8 +40,15 @@ def select_gl_backend() -> str:
 
 def import_mujoco() -> ModuleType:
     """Import MuJoCo after choosing the GL backend (or raise the ``afp[sim]`` install hint)."""
-    select_gl_backend()
-    return require_package("mujoco", "sim")
+    backend = select_gl_backend()
+    try:
+        return require_package("mujoco", "sim")
+    except MissingExtraError:
+        raise
+    except Exception as e:  # noqa: BLE001 - mujoco loads the MUJOCO_GL backend's libraries at import
+        if _is_gl_failure(e):
+            raise RenderingUnavailableError(f"MuJoCo could not load OpenGL for MUJOCO_GL={backend} ({type(e).__name__}: {e}).\n{HOW_TO_FIX}") from e
+        raise
 
 
 _ROBOSUITE: ModuleType | None = None
@@ -61,11 +68,30 @@ def import_robosuite() -> ModuleType:
     logging.disable(logging.WARNING)
     try:
         suite = require_package("robosuite", "sim")
+    except MissingExtraError:
+        raise
+    except Exception as e:  # noqa: BLE001 - robosuite builds its GL context class at import time
+        if _is_gl_failure(e):
+            raise RenderingUnavailableError(
+                f"robosuite could not load OpenGL for MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({type(e).__name__}: {e}).\n{HOW_TO_FIX}"
+            ) from e
+        raise
     finally:
         logging.disable(previous)
     logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
     _ROBOSUITE = suite
     return suite
+
+
+def _is_gl_failure(e: BaseException) -> bool:
+    """True when an exception was raised inside PyOpenGL or MuJoCo's GL backends (a missing driver)."""
+    tb = e.__traceback__
+    while tb is not None:
+        name = tb.tb_frame.f_code.co_filename.replace("\\", "/")
+        if "/OpenGL/" in name or "/mujoco/egl/" in name or "/mujoco/osmesa/" in name or "renderers/context" in name:
+            return True
+        tb = tb.tb_next
+    return False
 
 
 def make_gl_context(width: int, height: int):

@@ -108,6 +108,18 @@ def test_capture_changes_nothing_and_leaves_nothing_behind(adapter, policy, batc
     assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
 
 
+def test_gradient_checkpointing_keeps_the_capture(adapter, batch):
+    pol = adapter.build_policy(toy_meta(), {"tiny": True, "use_gradient_checkpointing": True,
+                                            "mot_checkpoint_mixed_attn": True})
+    pol.train()
+    torch.manual_seed(4)
+    out = adapter.forward(pol, batch)
+    assert out.layer_attention.shape[0] == len(pol.model.mot.layers)
+    grads = torch.autograd.grad(out.attention.square().sum(), [p for _, p in adapter.trainable_parameters(pol)],
+                                allow_unused=True)
+    assert any(g is not None and float(g.abs().sum()) > 0 for g in grads)
+
+
 def test_image_sizes_that_split_tokens_across_cameras_are_refused(adapter):
     pol = adapter.build_policy(toy_meta(), {"tiny": True, "image_size": (128, 224)})
     with pytest.raises(ValueError, match="multiple of 32 wide"):

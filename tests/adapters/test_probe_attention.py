@@ -202,3 +202,32 @@ def test_mask_holding_only_the_selected_rows():
     got = probe_attention(q, k, rows, torch.arange(1, 6), mask=causal_row_mask(rows, 12, pad),
                           compute_dtype=torch.float64).attention
     assert torch.allclose(ref, got)
+
+
+def test_probe_inside_a_checkpoint_that_recomputes_without_it():
+    """Capture hooks exist only during the forward pass; outside_checkpoint keeps the checkpoint's
+    saved-tensor count equal between the forward and its hook-free recompute."""
+    from torch.utils.checkpoint import checkpoint
+
+    from afp.attention_probe import check_capture_has_grad, outside_checkpoint
+
+    lin = torch.nn.Linear(4, 4)
+    rec = LayerProbes()
+    state = {"hooked": True}
+
+    def layer(x):
+        q = lin(x).view(1, 1, 5, 4)
+        if state["hooked"]:
+            with outside_checkpoint():
+                rec.add(probe_attention(q, q, [4], [0, 1]).attention)
+        return q.sum()
+
+    x = torch.randn(5, 4, requires_grad=True)
+    out = checkpoint(layer, x, use_reentrant=False)
+    state["hooked"] = False  # the capture context has exited before backward
+    (out + rec.mean().sum()).backward()
+    assert lin.weight.grad is not None and len(rec) == 1
+    with pytest.raises(RuntimeError, match="use_reentrant"):
+        check_capture_has_grad(torch.ones(2, 3), "test")  # grad mode on, but no graph
+    with torch.no_grad():
+        check_capture_has_grad(torch.ones(2, 3), "test")  # evaluation: fine

@@ -86,3 +86,11 @@ def test_wilson_interval_known_values():
     assert abs(lo - 0.7225) < 1e-3 and hi == 1.0
     with pytest.raises(ValueError):
         wilson_interval(3, 0)
+
+
+def test_unknown_gl_backend_is_named(monkeypatch):
+    from afp.sim.backend import RenderingUnavailableError, select_gl_backend
+
+    monkeypatch.setenv("MUJOCO_GL", "wgl")
+    with pytest.raises(RenderingUnavailableError, match="libosmesa6"):
+        select_gl_backend()
