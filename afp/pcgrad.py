@@ -54,14 +54,19 @@ def _params(params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.
 
 
 def _grads(loss: torch.Tensor, params: list[torch.nn.Parameter], retain_graph: bool) -> list[torch.Tensor]:
+    """Per-parameter gradients of ``loss`` (zeros where a parameter is unused)."""
     if not loss.requires_grad:
         return [torch.zeros_like(p) for p in params]
     gs = torch.autograd.grad(loss, params, retain_graph=retain_graph, allow_unused=True)
     return [torch.zeros_like(p) if g is None else g for p, g in zip(params, gs)]
 
 
-def _dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> torch.Tensor:
-    return torch.stack([(x.double() * y.double()).sum() for x, y in zip(a, b)]).sum()
+def _dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
+    """Full-vector dot product: float32 BLAS per parameter block, blocks summed in float64.
+
+    No flattened copy of the gradient vector is made (it costs more than the dot itself for big models).
+    """
+    return float(sum(float(torch.dot(x.reshape(-1), y.reshape(-1))) for x, y in zip(a, b)))
 
 
 def _all_reduce_mean(grads: list[torch.Tensor]) -> list[torch.Tensor]:
@@ -78,10 +83,10 @@ def _all_reduce_mean(grads: list[torch.Tensor]) -> list[torch.Tensor]:
 
 
 def _accumulate(params: list[torch.nn.Parameter], grads: list[torch.Tensor]) -> None:
+    """Add gradients into ``p.grad`` like ``backward()`` does (fresh tensors are adopted, not copied)."""
     for p, g in zip(params, grads):
-        g = g.to(p.dtype)
         if p.grad is None:
-            p.grad = g.detach().clone()
+            p.grad = g if g.dtype == p.dtype else g.to(p.dtype)
         else:
             p.grad.add_(g)
 
@@ -113,20 +118,19 @@ def afp_backward(
     distributed = dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
     if mode == "weighted" and not distributed:
         total = action_loss + lam * afp_loss if afp_loss.requires_grad else action_loss
-        grads = _grads(total, ps, retain_graph=False)
-        _accumulate(ps, grads)
+        total.backward(inputs=ps)
         return PCGradStats(float("nan"), False, float("nan"), float("nan"), float("nan"))
     g_act = _all_reduce_mean(_grads(action_loss, ps, retain_graph=afp_loss.requires_grad))
     g_afp = _all_reduce_mean(_grads(afp_loss, ps, retain_graph=False))
-    dot = _dot(g_afp, g_act)
-    n_act2 = _dot(g_act, g_act)
-    n_afp2 = _dot(g_afp, g_afp)
-    projected = False
-    if mode == "pcgrad" and dot < 0 and n_act2 > 0:
-        coef = (dot / n_act2).to(g_afp[0].dtype)
-        g_afp = [ga - coef * gc for ga, gc in zip(g_afp, g_act)]
-        projected = True
-    _accumulate(ps, [gc + lam * ga for gc, ga in zip(g_act, g_afp)])
+    dot, n_act2, n_afp2 = _dot(g_afp, g_act), _dot(g_act, g_act), _dot(g_afp, g_afp)
+    projected = mode == "pcgrad" and dot < 0 and n_act2 > 0
+    # grad = g_act + lam * (g_afp - c * g_act) = (1 - lam * c) * g_act + lam * g_afp, computed in place.
+    act_scale = 1.0 - float(lam) * dot / n_act2 if projected else 1.0
+    if act_scale != 1.0:
+        torch._foreach_mul_(g_act, act_scale)
+    if lam:
+        torch._foreach_add_(g_act, g_afp, alpha=float(lam))
+    _accumulate(ps, g_act)
     denom = math.sqrt(float(n_act2) * float(n_afp2))
     cosine = float(dot) / denom if denom > 0 else 0.0
     return PCGradStats(cosine, projected, math.sqrt(float(n_act2)), math.sqrt(float(n_afp2)), float(dot))

@@ -620,14 +620,21 @@ def base_model_copy(policy: nn.Module) -> nn.Module:
 
 
 def _apply_rotary(attn: nn.Module, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate ``x`` [B, H, L, d] with the host module's own ``apply_rotary_pos_emb`` (Llama convention)."""
-    fn = getattr(sys.modules.get(type(attn).__module__), "apply_rotary_pos_emb", None)
+    """Rotate ``x`` [B, H, L, d] as the host Llama does: ``x * cos + rotate_half(x) * sin``.
+
+    The host module's own ``rotate_half`` is used (one tensor at a time; its ``apply_rotary_pos_emb``
+    would rotate a q/k pair, and the probe's q rows and keys sit at different positions).
+    """
+    module = sys.modules.get(type(attn).__module__)
+    rotate_half = getattr(module, "rotate_half", None)
+    c, s = cos.unsqueeze(1), sin.unsqueeze(1)
+    if rotate_half is not None:
+        return x * c + rotate_half(x) * s
+    fn = getattr(module, "apply_rotary_pos_emb", None)
     if fn is not None:
         return fn(x, x, cos, sin)[0]
-    c, s = cos.unsqueeze(1), sin.unsqueeze(1)
     half = x.shape[-1] // 2
-    rot = torch.cat([-x[..., half:], x[..., :half]], dim=-1)
-    return x * c + rot * s
+    return x * c + torch.cat([-x[..., half:], x[..., :half]], dim=-1) * s
 
 
 def _hook_llama_attention(attn: nn.Module, layer_idx: int, record: LayerProbes, rows: torch.Tensor,

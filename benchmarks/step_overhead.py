@@ -91,7 +91,11 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--policy", default="{}", help="JSON policy overrides (e.g. tiny builds)")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads (1 is the stable choice on a shared machine: OpenMP spinning under "
+                         "contention makes 2-thread timings swing by 10x)")
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
 
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:

@@ -182,6 +182,9 @@ def collect(
         if not overwrite:
             raise CollectError(f"{out} already exists; pass --overwrite to replace it (a cached partial run in {out.name}.partial is kept)")
         shutil.rmtree(out)
+    from afp.extras import require_package
+
+    require_package("lerobot", "lerobot")  # fail before simulating, not after
     cache = _prepare_cache(out, config)
 
     kept: list[int] = []
@@ -219,6 +222,9 @@ def _known_cameras(task: TaskSpec) -> tuple[str, ...]:
 
 
 def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: list[int], out: Path, repo_id: str) -> int:
+    from afp.extras import require_package
+
+    require_package("lerobot", "lerobot")
     import datasets
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

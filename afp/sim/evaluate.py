@@ -50,6 +50,9 @@ class LoadedPolicy:
 
 def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu") -> LoadedPolicy:
     """Load a policy saved by LeRobot (``save_pretrained``) with its own processors, ready for rollouts."""
+    from afp.extras import require_package
+
+    require_package("lerobot", "lerobot")
     import torch
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors

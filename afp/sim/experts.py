@@ -222,24 +222,27 @@ def pick_and_place(
     ]
 
 
-def box_grasp_yaw(box: str, neighbours: tuple[str, ...] = (), clearance: float = 0.15) -> Yaw:
+def box_grasp_yaw(box: str, neighbours: tuple[str, ...] = (), clearance: float = 0.15, home_yaw: float | None = None) -> Yaw:
     """Eef yaw that puts the fingers across a box's faces, on the side away from nearby objects.
 
     A box allows two finger axes (its face normals); if another object stands close along one of them
     an open finger would land on it, so take the axis most perpendicular to the nearest neighbours.
+    Ties go to the yaw nearest the current one, or nearest ``home_yaw`` when given (tasks that turn
+    the wrist a lot would otherwise walk it into its joint limit).
     """
 
     def choose(s: Sim) -> float:
         offset = s.finger_axis_yaw - s.eef_yaw
+        ref = s.eef_yaw if home_yaw is None else home_yaw
         centre = s.body_pos(box)
         near = [s.body_pos(n) - centre for n in neighbours]
         near = [d for d in near if np.linalg.norm(d[:2]) < clearance]
         best, best_key = None, None
         for k in (0, 1):
             finger = s.body_yaw(box) + k * np.pi / 2
-            eef = nearest_symmetric_yaw(finger - offset, s.eef_yaw, np.pi)
+            eef = nearest_symmetric_yaw(finger - offset, ref, np.pi)
             blocked = max((abs(np.cos(finger - np.arctan2(d[1], d[0]))) for d in near), default=0.0)
-            key = (round(blocked, 1), abs(wrap(eef - s.eef_yaw)))
+            key = (round(blocked, 1), abs(wrap(eef - ref)))
             if best_key is None or key < best_key:
                 best, best_key = eef, key
         return float(best)

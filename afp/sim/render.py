@@ -11,12 +11,14 @@ with one lookup-table gather.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 import numpy as np
 
 from afp.sim.backend import import_mujoco, make_gl_context
 
+_LOG = logging.getLogger(__name__)
 _GL_CONTEXT = None
 _MAX_SIZE = 1024  # the shared context's framebuffer bound; MuJoCo renders into its own offscreen FBO
 
@@ -27,6 +29,10 @@ def _shared_context():
         _GL_CONTEXT = make_gl_context(_MAX_SIZE, _MAX_SIZE)
     _GL_CONTEXT.make_current()
     return _GL_CONTEXT
+
+
+def _log_mujoco_warning(message: str) -> None:
+    _LOG.debug("mujoco: %s", message.strip())
 
 
 @dataclass(frozen=True)
@@ -56,7 +62,14 @@ class SceneRenderer:
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), self.height)
         if fast:
             model.vis.quality.offsamples = 0
-        self._con = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50)
+        # Uploading some textures on llvmpipe makes MuJoCo warn "OpenGL error 0x502 in or before
+        # mjr_makeContext" (harmless); its default handler would write MUJOCO_LOG.TXT into the cwd.
+        previous = mj.get_mju_user_warning()
+        mj.set_mju_user_warning(_log_mujoco_warning)
+        try:
+            self._con = mj.MjrContext(model, mj.mjtFontScale.mjFONTSCALE_50)
+        finally:
+            mj.set_mju_user_warning(previous)
         mj.mjr_setBuffer(mj.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._scene = mj.MjvScene(model, maxgeom=10000)
         if fast:

@@ -176,16 +176,19 @@ def _square_expert(sim):
 
 def _insert_into(piece: str, holder: str, drop_z: float, others: tuple[str, ...], first_index: int = 0):
     """Pick ``piece`` and release it, turned to the holder's yaw, ``drop_z`` above the holder's centre."""
-    from afp.sim.experts import box_grasp_yaw, nearest_symmetric_yaw, pick_and_place, wrap
+    from afp.sim.experts import box_grasp_yaw, pick_and_place, wrap
 
     held = lambda s: s.body_pos(piece)  # noqa: E731
     goal = lambda s: s.body_pos(holder) + np.array([0.0, 0.0, drop_z])  # noqa: E731
 
     def place_yaw(s):
+        # of the four quarter turns that line the piece up with the holder, the one nearest the wrist's home
         p = s.body_yaw(piece)
-        return s.eef_yaw + wrap(nearest_symmetric_yaw(s.body_yaw(holder), p, np.pi / 2) - p)
+        turns = [wrap(s.body_yaw(holder) + k * np.pi / 2 - p) for k in range(4)]
+        return s.eef_yaw + min(turns, key=lambda d: abs(wrap(s.eef_yaw + d - PANDA_START_YAW)))
 
-    return pick_and_place(held, held, goal, grasp_yaw=box_grasp_yaw(piece, others + (holder,)), place_yaw=place_yaw, lift=0.10, first_index=first_index)
+    grasp_yaw = box_grasp_yaw(piece, others + (holder,), home_yaw=PANDA_START_YAW)
+    return pick_and_place(held, held, goal, grasp_yaw=grasp_yaw, place_yaw=place_yaw, lift=0.10, first_index=first_index)
 
 
 def _three_piece_expert(sim):
