@@ -7,11 +7,13 @@ cd "$(dirname "$0")/.."
 DEV=0; [ "${1:-}" = "--dev" ] && DEV=1
 
 need_apt=()
-have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
-have_lib libEGL.so.1 || need_apt+=(libegl1)
-have_lib libOSMesa.so || need_apt+=(libosmesa6)
-have_lib libGL.so.1 || need_apt+=(libgl1)
-if [ "$DEV" = 1 ] && ! command -v chromium >/dev/null 2>&1; then need_apt+=(chromium); fi
+have_pkg() { dpkg-query -W -f='${Status}' "$1" 2>/dev/null | grep -q "install ok installed"; }
+if command -v dpkg-query >/dev/null 2>&1; then
+  # MuJoCo offscreen rendering on the CPU: EGL through Mesa (llvmpipe), OSMesa as the fallback.
+  for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libosmesa6; do have_pkg "$p" || need_apt+=("$p"); done
+  # The annotation tool's browser test drives Debian's chromium (Playwright never downloads a browser here).
+  if [ "$DEV" = 1 ]; then have_pkg chromium || need_apt+=(chromium); fi
+fi
 if [ ${#need_apt[@]} -gt 0 ]; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
     echo "[setup] apt-get install ${need_apt[*]}"
