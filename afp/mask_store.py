@@ -24,6 +24,8 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from afp.atomic import atomic_write_bytes
+
 FORMAT = "afp-mask-store"
 VERSION = 1
 _EPISODE_RE = re.compile(r"^episode_(\d{6})\.safetensors$")
@@ -41,19 +43,6 @@ def camera_short_name(key: str) -> str:
 def mask_feature_key(camera: str) -> str:
     """The LeRobot dataset feature that holds a camera's mask: ``observation.afp_mask.<camera>``."""
     return f"observation.afp_mask.{camera_short_name(camera)}"
-
-
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class MaskStore:
@@ -92,7 +81,7 @@ class MaskStore:
         self._write_index()
 
     def _write_index(self) -> None:
-        _atomic_write_bytes(self.root / "index.json", json.dumps(self._index, indent=2).encode())
+        atomic_write_bytes(self.root / "index.json", json.dumps(self._index, indent=2).encode())
 
     def episodes(self) -> list[int]:
         out = []

@@ -27,7 +27,8 @@ from typing import Callable
 
 import numpy as np
 
-from afp.annotate.export import atomic_write_bytes, export_episode, merge_layers, safe_name, write_mask_store
+from afp.annotate.export import export_episode, merge_layers, safe_name, write_mask_store
+from afp.atomic import atomic_write_bytes
 from afp.annotate.propagate import KeyFrame, Propagator
 from afp.annotate.segment import Segmenter
 from afp.annotate.sources import FrameSource
