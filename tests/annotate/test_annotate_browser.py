@@ -3,12 +3,14 @@
 The test draws an episode whose object it knows (a red disk moving over a textured table, a distractor
 square, a bar that occludes the disk mid-episode), clicks on it as an annotator would, propagates with the
 progress bar, saves, and compares the saved alpha masks with the known object. Screenshots go to
-``test-artifacts/annotate.png`` and ``docs/annotate.png``.
+``test-artifacts/annotate.png`` and ``test-artifacts/annotate_correction.png`` (``docs/annotate.png`` with
+AFP_UPDATE_DOCS=1).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import threading
 from pathlib import Path
@@ -115,7 +117,10 @@ def test_browser_annotate_propagate_save(served) -> None:
             with page.expect_response(lambda r: "/api/overlay/13.png" in r.url):
                 page.locator("#scrubber").fill("13")
             page.wait_for_timeout(300)
-            page.screenshot(path=str(REPO / "docs" / "annotate.png"), full_page=True)
+            # Tests never rewrite tracked files: docs/annotate.png is refreshed only with AFP_UPDATE_DOCS=1.
+            docs_png = REPO / "docs" / "annotate.png" if os.environ.get("AFP_UPDATE_DOCS") == "1" else \
+                REPO / "test-artifacts" / "annotate_correction.png"
+            page.screenshot(path=str(docs_png), full_page=True)
             assert not console_errors, console_errors
         finally:
             browser.close()
