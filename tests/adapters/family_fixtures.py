@@ -7,53 +7,28 @@ process into a temporary folder that is removed at exit.
 
 from __future__ import annotations
 
-import atexit
-import functools
-import shutil
-import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
-import pytest
 import torch
 
+from toy_fixtures import one_thread, raw_batch_for, toy_dataset_for, toy_meta_for  # noqa: F401 (fixture)
 
-@functools.lru_cache(maxsize=1)
+
+SEED = 5
+
+
 def toy_dataset() -> Path:
-    from afp.toydata import ToySpec, build_toy_dataset
-
-    root = Path(tempfile.mkdtemp(prefix="afp-family-toy-"))
-    atexit.register(shutil.rmtree, root, ignore_errors=True)
-    return build_toy_dataset(root / "toy", ToySpec(episodes=2, frames=8, size=48, seed=5))
+    return toy_dataset_for(SEED)
 
 
-@functools.lru_cache(maxsize=1)
 def toy_meta() -> Any:
-    from afp.data import load_metadata
-
-    return load_metadata(str(toy_dataset()))
+    return toy_meta_for(SEED)
 
 
 def raw_batch(adapter: Any, policy: torch.nn.Module, indices: tuple[int, ...] = (0, 5, 9)) -> dict[str, Any]:
     """A collated raw batch (images in [0, 1], masks, task strings) as the afp trainer builds it."""
-    from torch.utils.data import default_collate
-
-    from afp.data import MaskedLeRobotDataset
-
-    ds = MaskedLeRobotDataset(str(toy_dataset()), cameras=adapter.camera_keys(policy),
-                              delta_timestamps=adapter.delta_timestamps(policy, toy_meta()), masks="feature")
-    return default_collate([ds[i] for i in indices])
-
-
-@pytest.fixture
-def one_thread() -> Iterator[None]:
-    """Tiny models run faster on one thread (and do not fight other processes for the two cores)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(n)
+    return raw_batch_for(SEED, adapter, policy, indices)
 
 
 def evaluate(adapter: Any, policy: torch.nn.Module, seeds: tuple[int, ...] = (0, 1, 2, 3),
