@@ -34,17 +34,22 @@ def policy_features(dataset_features: Mapping[str, dict]) -> dict[str, Any]:
     return dataset_to_policy_features(feats)
 
 
-def make_config(policy_type: str, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> Any:
-    """A ``PreTrainedConfig`` of ``policy_type`` with features from ``dataset_meta`` and overrides applied."""
-    require_package("lerobot", "lerobot")
+def set_dataset_features(cfg: Any, dataset_meta: Any) -> None:
+    """Point a policy config's input/output features at a dataset's (mask features left out)."""
     from lerobot.configs.types import FeatureType
-    from lerobot.policies.factory import make_policy_config
 
-    overrides = dict(overrides or {})
-    cfg = make_policy_config(policy_type, **overrides)
     feats = policy_features(dataset_meta.features)
     cfg.output_features = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
     cfg.input_features = {k: f for k, f in feats.items() if k not in cfg.output_features}
+
+
+def make_config(policy_type: str, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> Any:
+    """A ``PreTrainedConfig`` of ``policy_type`` with features from ``dataset_meta`` and overrides applied."""
+    require_package("lerobot", "lerobot")
+    from lerobot.policies.factory import make_policy_config
+
+    cfg = make_policy_config(policy_type, **dict(overrides or {}))
+    set_dataset_features(cfg, dataset_meta)
     return cfg
 
 
@@ -86,11 +91,7 @@ class LeRobotPolicyIO:
         for k, v in kwargs.pop("config_overrides", {}).items():
             setattr(cfg, k, v)
         if dataset_meta is not None:
-            from lerobot.configs.types import FeatureType
-
-            feats = policy_features(dataset_meta.features)
-            cfg.output_features = {k: f for k, f in feats.items() if f.type is FeatureType.ACTION}
-            cfg.input_features = {k: f for k, f in feats.items() if k not in cfg.output_features}
+            set_dataset_features(cfg, dataset_meta)
         policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg, **kwargs)
         try:
             pre, post = make_pre_post_processors(cfg, pretrained_path=path)

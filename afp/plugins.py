@@ -20,7 +20,7 @@ from typing import Any, Callable, Iterable
 import pluggy
 
 from afp import hookspecs
-from afp.extras import MissingExtraError, install_hint, missing_for_extra
+from afp.extras import EXTRA_MODULES, MissingExtraError, install_hint, missing_for_extra
 
 ENTRY_POINT_GROUP = "afp"
 BUILTIN_DISTRIBUTION = "afp"
@@ -249,7 +249,9 @@ def get_adapter(name: str, **kwargs: Any) -> Any:
     except MissingExtraError as e:
         raise AdapterUnavailableError(f"adapter {spec.name!r} is unavailable: {e}") from e
     except ModuleNotFoundError as e:
-        if spec.extra and e.name and e.name.split(".")[0] in {m.split(".")[0] for m in missing_for_extra(spec.extra) or [e.name]}:
+        # A module the adapter's extra provides is missing: say how to install it. Any other missing module
+        # is a bug in the adapter and is re-raised as is.
+        if spec.extra and e.name and e.name.split(".")[0] in EXTRA_MODULES.get(spec.extra, ()):
             raise AdapterUnavailableError(f"adapter {spec.name!r} is unavailable: {e}; install with: {install_hint(spec.extra)}") from e
         raise
 

@@ -11,7 +11,6 @@ Nothing is downloaded: everything is drawn with numpy.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -142,4 +141,4 @@ def toy_summary(spec: ToySpec) -> str:
     """One line describing the toy dataset for logs."""
     return (f"toy reach: {spec.episodes} episodes x {spec.frames} frames, 2 cameras {spec.size}px, "
             f"distractor p={spec.distractor_prob}, seed {spec.seed}, masks={spec.masks}, "
-            f"{math.prod((spec.episodes, spec.frames))} frames")
+            f"{spec.episodes * spec.frames} frames")

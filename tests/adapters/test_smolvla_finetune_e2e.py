@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pytest
 import torch
 
 from vla_fixtures import one_thread  # noqa: F401 (fixture)
-from vla_e2e import lerobot_action, read_log, run_finetune
+from vla_e2e import assert_pcgrad_run_learned, lerobot_action, read_log, run_finetune
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -19,17 +18,7 @@ def test_finetune_smolvla_with_pcgrad_resumes_and_reloads(tmp_path: Path) -> Non
     run_finetune("smolvla", out, steps=15)
     assert (out / "checkpoints").exists() and (out / "policy" / "model.safetensors").exists()
     run_finetune("smolvla", out, steps=30, resume=True)
-    rows = read_log(out)
-    assert [r["step"] for r in rows] == list(range(5, 35, 5))
-    first, last = rows[0], rows[-1]
-    print(f"smolvla e2e: action_loss {first['action_loss']:.4f} -> {last['action_loss']:.4f}, "
-          f"afp_loss {first['afp_loss']:.4f} -> {last['afp_loss']:.4f}, "
-          f"projections {last['projections_total']}/{last['step']}")
-    assert last["action_loss"] < first["action_loss"]
-    assert last["afp_loss"] < first["afp_loss"]
-    assert all("cosine" in r and "projection_rate" in r for r in rows)  # PCGrad statistics are logged
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["steps"] == 30
+    rows = assert_pcgrad_run_learned("smolvla", out, steps=30)
     policy, action = lerobot_action(out / "policy")
     assert type(policy).__name__ == "SmolVLAPolicy" and action.shape == (1, 2) and torch.isfinite(action).all()
     # Resume is exact. Checkpoints hold the trained weights only, so this also shows the frozen VLM comes

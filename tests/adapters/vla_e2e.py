@@ -36,6 +36,21 @@ def read_log(out: Path) -> list[dict[str, Any]]:
     return [json.loads(l) for l in (out / "log.jsonl").read_text().splitlines() if l.strip()]
 
 
+def assert_pcgrad_run_learned(label: str, out: Path, steps: int) -> list[dict[str, Any]]:
+    """The run logged every 5 steps up to ``steps``, both losses fell, PCGrad statistics are there."""
+    rows = read_log(out)
+    assert [r["step"] for r in rows] == list(range(5, steps + 5, 5))
+    first, last = rows[0], rows[-1]
+    print(f"{label} e2e: action_loss {first['action_loss']:.4f} -> {last['action_loss']:.4f}, "
+          f"afp_loss {first['afp_loss']:.4f} -> {last['afp_loss']:.4f}, "
+          f"projections {last['projections_total']}/{last['step']}")
+    assert last["action_loss"] < first["action_loss"]
+    assert last["afp_loss"] < first["afp_loss"]
+    assert all("cosine" in r and "projection_rate" in r for r in rows)  # PCGrad statistics are logged
+    assert json.loads((out / "summary.json").read_text())["steps"] == steps
+    return rows
+
+
 def lerobot_action(policy_dir: Path, frame_index: int = 2) -> Any:
     """Reload with LeRobot's own calls and answer select_action on one dataset frame."""
     import torch
