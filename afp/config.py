@@ -41,6 +41,7 @@ class AFPConfig(_Strict):
     per_layer: bool = Field(False, description="loss per layer then averaged, instead of on the layer mean")
     eps: float = Field(0.01, ge=0, description="samples whose pooled mask sums below eps are left out")
     detach_normaliser: bool = False
+    monitor: bool = Field(False, description="mode=off: still measure L_AFP each step (no gradient), for comparisons")
 
     @field_validator("mode", mode="before")
     @classmethod
@@ -51,6 +52,11 @@ class AFPConfig(_Strict):
     @property
     def active(self) -> bool:
         return self.mode != "off" and self.lam > 0
+
+    @property
+    def measured(self) -> bool:
+        """L_AFP is computed each step: trained on when active, only logged when monitoring."""
+        return self.active or self.monitor
 
 
 class FinetuneConfig(_Strict):

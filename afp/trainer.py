@@ -140,7 +140,7 @@ def finetune(
         cameras=cameras,
         delta_timestamps=adapter.delta_timestamps(policy, meta),
         masks=cfg.masks,
-        require_masks=cfg.afp.active,
+        require_masks=cfg.afp.measured,
         episodes=cfg.episodes,
     )
 
@@ -260,23 +260,18 @@ def _train_step(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], came
     masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
     batch = adapter.preprocess(policy, raw)
     active = cfg.afp.active
-    out = adapter.forward(policy, batch, capture=active)
+    out = adapter.forward(policy, batch, capture=cfg.afp.measured)
     stats: dict[str, float] = {"action_loss": float(out.action_loss.detach())}
     if not math.isfinite(stats["action_loss"]):
         raise TrainingError(f"step {step}: action loss is {stats['action_loss']}; stopping (last checkpoint kept)")
+    gl = _grounding_loss(cfg, out, masks) if cfg.afp.measured else None  # monitored only when not active
+    if gl is not None:
+        stats.update(afp_loss=gl.item(), empty_masks=float(gl.n_empty_mask), zero_attention=float(gl.n_zero_attention))
     if active:
-        if out.attention is None:
-            raise TrainingError(f"adapter {cfg.adapter!r} returned no attention although capture was requested")
-        check_attention(out.attention, out.grid)
-        w = pool_mask_to_grid(masks, out.grid).to(out.attention.device)
-        att = out.layer_attention if cfg.afp.per_layer and out.layer_attention is not None else out.attention
-        gl = afp_loss(att, w, reduction=cfg.afp.reduction, per_layer=cfg.afp.per_layer, eps=cfg.afp.eps,
-                      detach_normaliser=cfg.afp.detach_normaliser)
         try:
             pc = afp_backward(out.action_loss, gl, named, lam=cfg.afp.lam, mode=cfg.afp.mode)  # type: ignore[arg-type]
         except FloatingPointError as e:
             raise TrainingError(f"step {step}: {e}; stopping (last checkpoint kept)") from e
-        stats.update(afp_loss=gl.item(), empty_masks=float(gl.n_empty_mask), zero_attention=float(gl.n_zero_attention))
         if cfg.afp.mode == "pcgrad":
             stats.update(cosine=pc.cosine, projected=float(pc.projected), g_act_norm=pc.g_act_norm, g_afp_norm=pc.g_afp_norm)
     else:
@@ -291,6 +286,18 @@ def _train_step(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], came
     scheduler.step()
     optimizer.zero_grad(set_to_none=True)
     return stats
+
+
+def _grounding_loss(cfg: FinetuneConfig, out: Any, masks: dict[str, torch.Tensor]) -> Any:
+    if out.attention is None:
+        raise TrainingError(f"adapter {cfg.adapter!r} returned no attention although capture was requested")
+    check_attention(out.attention, out.grid)
+    w = pool_mask_to_grid(masks, out.grid).to(out.attention.device)
+    att = out.layer_attention if cfg.afp.per_layer and out.layer_attention is not None else out.attention
+    if not cfg.afp.active:
+        att = att.detach()
+    return afp_loss(att, w, reduction=cfg.afp.reduction, per_layer=cfg.afp.per_layer, eps=cfg.afp.eps,
+                    detach_normaliser=cfg.afp.detach_normaliser)
 
 
 def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: float) -> dict[str, Any]:

@@ -12,7 +12,7 @@ app = typer.Typer(
     help="Artificial Foveated Perception: ground a robot policy's attention on what matters for the task.",
     no_args_is_help=True,
     context_settings={"help_option_names": ["-h", "--help"]},
-    epilog="Examples: afp adapters list | afp toydata --out data/toy | afp finetune --adapter act --dataset data/toy",
+    epilog="Examples: afp demo | afp adapters list | afp sim tasks | afp finetune --adapter act --dataset data/toy",
 )
 
 # Sub-apps: (module under afp.cli, command name). Modules expose a typer `app`; a module that defines a

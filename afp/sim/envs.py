@@ -32,6 +32,9 @@ from afp.sim.scene import (
 )
 
 
+MODEL_BUILD_SEED = 12345  # the generator robosuite's model building draws from (object sizes): fixed for every scene
+
+
 class AfpSceneMixin:
     """Seeded ID/OOD scenes for a robosuite env. Put it first in the bases (it calls ``super()``)."""
 
@@ -74,7 +77,12 @@ class AfpSceneMixin:
 
     # -- robosuite hooks ------------------------------------------------------------------------------
     def _load_model(self) -> None:
+        # Building the model may draw from env.rng (Lift draws its cube's size). Give the build a fixed
+        # generator, then restore the episode's layout generator, so a layout never depends on whether
+        # this reset rebuilt the model (OOD, or the first ID reset after OOD) or not.
+        self.rng = np.random.default_rng(MODEL_BUILD_SEED)
         super()._load_model()
+        self.rng = scene_rng(self._afp_seed, 0)
         self._afp_distractors = [build_distractor(s) for s in self._afp_plan.items]
         if self._afp_distractors:
             self.model.merge_objects(self._afp_distractors)

@@ -311,6 +311,37 @@ TASKS: dict[str, TaskSpec] = {
 }
 
 
+# Tasks that live in their own modules (one module per scene family): each exports ``TASK`` (a TaskSpec)
+# or ``TASKS_DEFINED`` (a tuple of them). Importing them must not import robosuite.
+TASK_MODULES: tuple[str, ...] = (
+    "afp.sim.task_lift_cue",
+    "afp.sim.task_threading",
+    "afp.sim.task_mug_cleanup",
+    "afp.sim.task_coffee_preparation",
+    "afp.sim.task_kitchen",
+)
+
+
+def _register_task_modules() -> None:
+    from importlib import import_module
+
+    for module_name in TASK_MODULES:
+        try:
+            module = import_module(module_name)
+        except ModuleNotFoundError as e:
+            if e.name == module_name:  # not written yet
+                continue
+            raise
+        specs = getattr(module, "TASKS_DEFINED", None) or (module.TASK,)
+        for spec in specs:
+            if spec.name in TASKS:
+                raise ValueError(f"task {spec.name!r} from {module_name} is already registered")
+            TASKS[spec.name] = spec
+
+
+_register_task_modules()
+
+
 class UnknownTaskError(KeyError):
     def __str__(self) -> str:
         return str(self.args[0])

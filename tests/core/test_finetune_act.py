@@ -135,3 +135,16 @@ def test_cli_end_to_end_with_mask_features(toy_dataset, tmp_path):
     assert r.exit_code == 0, r.output
     assert "configuration" in r.output and "lam: 0.1" in r.output
     assert (out / "policy" / "model.safetensors").exists() and (out / "config.yaml").exists()
+
+
+def test_monitoring_measures_afp_loss_without_changing_the_direct_run(toy_dataset, tmp_path):
+    """afp.monitor logs L_AFP for a direct run (for comparison curves) and must not alter its training."""
+    plain, watched = tmp_path / "plain", tmp_path / "watched"
+    finetune(_cfg(toy_dataset, plain, 4, "afp.mode=off"), progress=False)
+    finetune(_cfg(toy_dataset, watched, 4, "afp.mode=off", "afp.monitor=true"), progress=False)
+    assert all("afp_loss" not in r for r in _rows(plain))
+    rows = _rows(watched)
+    assert all(r["afp_loss"] > 0 and "cosine" not in r for r in rows)
+    a = load_file(str(plain / "checkpoints" / "step_00000004" / "trainable.safetensors"))
+    b = load_file(str(watched / "checkpoints" / "step_00000004" / "trainable.safetensors"))
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)

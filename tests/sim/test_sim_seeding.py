@@ -56,6 +56,20 @@ def test_id_and_ood_share_the_task_layout(env):
     np.testing.assert_allclose(qpos_id, qpos_id2)
 
 
+def test_layout_does_not_depend_on_what_ran_before():
+    """A fresh env's first ID reset (no model rebuild) and ID/OOD resets after rebuilds share the layout."""
+    fresh = make_env(get_task("lift"))
+    try:
+        first = _scene(fresh, 5, "id")[0]
+        after_ood = [_scene(fresh, 5, s)[0] for s in ("ood", "id")]
+        _scene(fresh, 9, "ood")
+        later = _scene(fresh, 5, "id")[0]
+    finally:
+        fresh.close()
+    for other in (*after_ood, later):
+        np.testing.assert_allclose(first[:2], other[:2], atol=1e-6)
+
+
 def test_distractors_keep_clear_of_task_objects_and_gripper(env):
     for seed in range(3):
         env.afp_reset(seed, "ood")

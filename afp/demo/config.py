@@ -1,0 +1,107 @@
+"""What ``afp demo`` runs: one pydantic model with two presets (the full demo and ``--quick`` for CI).
+
+Every number the demo's science depends on lives here, is written into the report, and can be changed
+with ``--set key=value``, so a reader can rerun exactly what produced a report, or vary one thing.
+The full preset is sized for about 15 minutes on 2 CPU cores; ``quick`` only checks that the pipeline
+runs end to end (a few episodes, a few optimiser steps), it says nothing about AFP.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DataPlan(_Strict):
+    """Which scripted episodes are collected. Seed ranges never overlap, so no set leaks into another."""
+
+    task: str = "lift"
+    size: int = Field(96, ge=32, le=256, description="square camera images, pixels")
+    cameras: list[str] = Field(default_factory=lambda: ["agentview", "robot0_eye_in_hand"])
+    train_episodes: int = Field(30, ge=1, description="ID demonstrations the policies are fine-tuned on")
+    train_seed: int = 0
+    masker_episodes: int = Field(8, ge=2, description="ID episodes whose ground-truth masks stand in for human labels")
+    masker_seed: int = 5000
+    diag_episodes: int = Field(4, ge=1, description="held-out episodes per setting (ID, OOD) for the grounding diagnosis")
+    diag_seed: int = 2000
+    workers: int = Field(2, ge=1, description="parallel simulation processes while collecting")
+
+
+class MaskerPlan(_Strict):
+    preset: str = "small"
+    max_steps: int = Field(150, ge=1)
+    batch_size: int = Field(4, ge=1)
+    num_frames: int = Field(3, ge=1, description="frames per clip the temporal modules see")
+    lr: float = 1e-3
+    text_encoder: str = "minilm"
+    seed: int = 0
+
+
+class PolicyPlan(_Strict):
+    """The one small policy (the ACT plugin) and the fine-tuning budget both runs share."""
+
+    adapter: str = "act"
+    steps: int = Field(1500, ge=1)
+    batch_size: int = Field(8, ge=1)
+    lr: float = 3e-4
+    seed: int = 0
+    lam: float = Field(10.0, ge=0, description="L_AFP weight of the AFP run (ACT's AFP gradient is ~2% of the action gradient)")
+    mode: Literal["pcgrad", "weighted"] = "pcgrad"
+    overrides: dict[str, Any] = Field(default_factory=dict, description="ACT config fields (chunk_size, dim_model, ...)")
+    log_every: int = Field(25, ge=1)
+
+
+class EvalPlan(_Strict):
+    episodes: int = Field(10, ge=1, description="closed-loop rollouts per policy and setting")
+    seed: int = Field(1000, description="episode i uses scene seed seed + i, the same for both policies")
+    horizon: int | None = Field(None, ge=1, description="steps per rollout (None: the task's)")
+    diag_frames: int = Field(64, ge=1, description="frames scored per setting by the grounding diagnosis")
+
+
+class DemoConfig(_Strict):
+    preset: Literal["full", "quick"] = "full"
+    masks: Literal["predicted", "gt"] = Field("predicted", description="masks the AFP run trains on")
+    data: DataPlan = Field(default_factory=DataPlan)
+    masker: MaskerPlan = Field(default_factory=MaskerPlan)
+    policy: PolicyPlan = Field(default_factory=PolicyPlan)
+    eval: EvalPlan = Field(default_factory=EvalPlan)
+
+    @model_validator(mode="after")
+    def _check(self) -> "DemoConfig":
+        if not self.data.cameras:
+            raise ValueError("data.cameras is empty")
+        return self
+
+    def fingerprint(self) -> str:
+        """Hash of everything that changes results (a resumed demo must be the same demo)."""
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+
+QUICK: dict[str, Any] = {
+    "preset": "quick",
+    "data": {"size": 64, "train_episodes": 3, "masker_episodes": 2, "diag_episodes": 1, "workers": 1},
+    "masker": {"max_steps": 4, "batch_size": 2},
+    "policy": {"steps": 12, "batch_size": 4, "log_every": 4},
+    "eval": {"episodes": 1, "horizon": 30, "diag_frames": 8},
+}
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def demo_config(quick: bool = False, overrides: dict[str, Any] | None = None) -> DemoConfig:
+    """The full or quick preset with nested overrides (``{"policy": {"lam": 3}}``) applied on top."""
+    data = QUICK if quick else {}
+    return DemoConfig.model_validate(_merge(data, overrides or {}))

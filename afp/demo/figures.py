@@ -1,0 +1,102 @@
+"""The demo report's pictures: scenes with masks, predicted vs true masks, and the two runs' curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from afp.curves import read_jsonl
+from afp.diagnose.overlay import blend, save_grid
+from afp.mask_store import MaskStore
+
+
+def _frames(root: Path, episode: int, positions: Sequence[float], cameras: Sequence[str]) -> list[tuple[int, dict[str, np.ndarray]]]:
+    """RGB frames (float [H, W, 3]) of one episode at relative positions in [0, 1], per camera."""
+    from afp.masker.sources import episode_bounds, open_lerobot
+
+    ds = open_lerobot(root)
+    bounds = {b[0]: (b[1], b[2]) for b in episode_bounds(ds)}
+    start, stop = bounds[episode]
+    out = []
+    for pos in positions:
+        i = start + int(round(pos * (stop - start - 1)))
+        item = ds[i]
+        frame = int(item["frame_index"])
+        out.append((frame, {c: item[f"observation.images.{c}"].permute(1, 2, 0).float().clamp(0, 1).numpy() for c in cameras}))
+    return out
+
+
+def scenes_figure(heldout: dict[str, Path], cameras: Sequence[str], png: Path) -> Path:
+    """Held-out ID vs OOD (same seed, so the same layout): camera image and ground-truth mask."""
+    rows, labels = [], []
+    for setting, root in heldout.items():
+        store = MaskStore(root / "afp_masks")
+        for frame, imgs in _frames(root, 0, (0.0, 0.5), cameras):
+            row = []
+            for c in cameras:
+                row += [imgs[c], blend(imgs[c], store.get(0, frame, c).float().numpy(), alpha=0.6)]
+            rows.append(row)
+            labels.append(f"{setting.upper()} frame {frame}")
+    cols = sum([[c, f"{c}: ground-truth mask"] for c in cameras], [])
+    return save_grid(rows, labels, cols, png, title="held-out scenes (same seed): ID vs OOD with distractors")
+
+
+def masks_figure(train_root: Path, predicted: Path | None, cameras: Sequence[str], png: Path) -> Path:
+    """Fine-tuning frames with the ground-truth mask and (when used) the masker's prediction."""
+    truth = MaskStore(train_root / "afp_masks")
+    pred = MaskStore(predicted) if predicted is not None else None
+    rows, labels = [], []
+    for frame, imgs in _frames(train_root, 0, (0.1, 0.5, 0.9), cameras):
+        row = []
+        for c in cameras:
+            row += [imgs[c], blend(imgs[c], truth.get(0, frame, c).float().numpy(), alpha=0.6)]
+            if pred is not None:
+                row.append(blend(imgs[c], pred.get(0, frame, c).float().numpy(), alpha=0.6))
+        rows.append(row)
+        labels.append(f"episode 0 frame {frame}")
+    cols = sum([[c, "ground truth"] + (["predicted (masker)"] if pred is not None else []) for c in cameras], [])
+    title = "fine-tuning set: masker predictions (never trained on these episodes) vs ground truth" if pred else "fine-tuning set: ground-truth masks"
+    return save_grid(rows, labels, cols, png, title=title)
+
+
+def curves_figure(logs: dict[str, Path], png: Path) -> Path:
+    """Both runs on shared axes: action loss, L_AFP (measured only in the direct run), PCGrad cosine, trigger rate."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = {k: read_jsonl(v) for k, v in logs.items()}
+    panels = [("action_loss", "action loss (L1)", "log"), ("afp_loss", "L_AFP (direct: measured, not trained)", "log"),
+              ("cosine", "cos(g_action, g_AFP) (AFP run)", "linear"), ("projection_rate", "PCGrad trigger rate (AFP run)", "linear")]
+    colours = {"direct": "#888888", "afp": "#d0471b"}
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.4))
+    for ax, (key, title, scale) in zip(axes, panels):
+        for name, rs in rows.items():
+            pts = [(r["step"], r[key]) for r in rs if key in r and r[key] is not None]
+            if pts:
+                x, y = zip(*pts)
+                ax.plot(x, y, label=name, color=colours.get(name), lw=1.4)
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        if scale == "log" and any(ax.get_lines()):
+            ax.set_yscale("log")
+        if key == "cosine":
+            ax.axhline(0, color="k", lw=0.6)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+    return png
+
+
+def rollout_strips(eval_result: dict[str, Any], k: int) -> list[tuple[str, Path]]:
+    """Up to ``k`` rollout strips of one evaluation, failures first when there are both (they teach more)."""
+    rolls = sorted(eval_result["rollouts"], key=lambda r: (r["success"], r["episode"]))
+    out = Path(eval_result["out"])
+    return [(f"seed {r['seed']}: {'success' if r['success'] else 'fail'} ({r['steps']} steps)", out / r["strip"])
+            for r in rolls[:k] if r.get("strip")]

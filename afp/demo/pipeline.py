@@ -1,0 +1,226 @@
+"""``afp demo``: the whole AFP loop on a simulated task, measured, in one command.
+
+1. Scripted demonstrations with ground-truth relevance masks (``afp sim collect``): a small "labelled" set
+   for the masker, the fine-tuning set, and held-out ID and OOD sets (same seeds, so the same layouts,
+   the OOD ones with distractors) for the grounding diagnosis.
+2. The mask predictor is trained briefly on the labelled set only and predicts the masks of the
+   fine-tuning set, which it never saw; its quality there is scored against the ground truth. The AFP
+   run trains on these predicted masks (``masks="gt"`` uses the ground truth instead, to compare).
+3. The same small policy (the ACT plugin) is fine-tuned twice, same seed, same data order, same budget:
+   direct (``afp.mode=off``, L_AFP only measured) and AFP + one-sided PCGrad.
+4. Grounding diagnosis (Soft-IoU, EMD against ground-truth masks) on the held-out ID and OOD frames, and
+   closed-loop rollouts of both saved policies in ID and OOD scenes (the same scene seeds for both).
+5. One self-contained HTML report plus the JSON behind it (:mod:`afp.demo.report`).
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from afp.demo.config import DemoConfig
+from afp.demo.stages import StageRunner
+
+POLICIES = ("direct", "afp")
+SETTINGS = ("id", "ood")
+
+
+class DemoPaths:
+    """Where each stage writes (all under one folder, so a report and its evidence travel together)."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.data = out / "data"
+        self.masker_set = self.data / "masker_labelled"
+        self.train_set = self.data / "train_id"
+        self.diag = {s: self.data / f"heldout_{s}" for s in SETTINGS}
+        self.masker_run = out / "masker"
+        self.predicted_masks = out / "masks_predicted"
+        self.runs = {p: out / "finetune" / p for p in POLICIES}
+        self.diagnose = out / "diagnose"
+        self.evals = {(p, s): out / "eval" / f"{p}_{s}" for p in POLICIES for s in SETTINGS}
+        self.figures = out / "figures"
+
+
+def _collect_stage(cfg: DemoConfig, out: Path, episodes: int, seed: int, setting: str) -> dict[str, Any]:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from afp.sim.collect import CollectConfig, collect
+
+    d = cfg.data
+    config = CollectConfig(d.task, episodes, setting, tuple(d.cameras), d.size, seed)
+    with Progress(TextColumn("  {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                  TimeElapsedColumn()) as bar:
+        job = bar.add_task(f"{d.task} {setting} seeds {seed}+", total=episodes, info="")
+        report = collect(config, out, workers=d.workers, overwrite=True,
+                         on_attempt=lambda s, ok, kept, failed: bar.update(job, completed=kept, info=f"expert failures {failed}"))
+    return {"path": str(out), "episodes": report.episodes, "frames": report.frames, "failures": report.failures,
+            "kept_seeds": report.kept_seeds, "failed_seeds": report.failed_seeds, "setting": setting,
+            "instruction": report.instruction}
+
+
+def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:
+    from afp.masker.config import load_train_config
+    from afp.masker.train import train
+
+    m = cfg.masker
+    tc = load_train_config(
+        None, [],
+        preset=m.preset, out_dir=str(paths.masker_run), seed=m.seed, epochs=10_000, max_steps=m.max_steps,
+        batch_size=m.batch_size, lr=m.lr, lr_drop_epochs=[], save_every=10_000, val_every=10_000,
+        keep_checkpoints=1, log_every=5,
+        model={"num_frames": m.num_frames, "text_encoder": m.text_encoder},
+        data={"root": str(paths.masker_set), "short_side": cfg.data.size, "crop": False, "val_fraction": 0.25,
+              "clips_per_episode": 8, "speed_min": 1.0, "speed_max": 3.0},
+    )  # fmt: skip
+    if paths.masker_run.exists() and not (paths.masker_run / "checkpoints").exists():
+        shutil.rmtree(paths.masker_run)
+    resume = (paths.masker_run / "checkpoints").exists()
+    result = train(tc, resume=resume)
+    val = result.val or {}
+    return {"checkpoint": str(result.checkpoint), "steps": result.steps, "backbone": result.weights_source,
+            "val_soft_iou": val.get("soft_iou"), "val_mae": val.get("mae"),
+            "curves": str(paths.masker_run / "curves.png")}
+
+
+def _predict_stage(cfg: DemoConfig, paths: DemoPaths, checkpoint: str) -> dict[str, Any]:
+    from afp.masker.predict import predict_dataset
+
+    res = predict_dataset(checkpoint, paths.train_set, out=paths.predicted_masks, overwrite=False)
+    quality = mask_quality(paths.predicted_masks, paths.train_set / "afp_masks")
+    return {"store": str(paths.predicted_masks), "frames": res.frames, "frames_per_second": res.frames_per_second,
+            "quality_vs_ground_truth": quality}
+
+
+def mask_quality(predicted: Path, truth: Path) -> dict[str, Any]:
+    """Per-frame Soft-IoU and mean absolute error of predicted vs ground-truth masks, mean and 95% CI."""
+    import torch
+
+    from afp.diagnose.stats import mean_ci
+    from afp.mask_store import MaskStore
+    from afp.metrics import soft_iou
+
+    pred, gt = MaskStore(predicted), MaskStore(truth)
+    ious, maes = [], []
+    for ep in gt.episodes():
+        want, have = gt.read_episode(ep), pred.read_episode(ep)
+        for cam, y in want.items():
+            x = have[cam].float().flatten(1)
+            y = y.float().flatten(1)
+            ious += soft_iou(x, y, rescale="none").tolist()
+            maes += (x - y).abs().mean(1).tolist()
+    return {"soft_iou": mean_ci(ious), "mae": mean_ci(maes), "frames": len(ious),
+            "note": "masker never saw these episodes; ground truth from MuJoCo segmentation"}
+
+
+def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str) -> dict[str, Any]:
+    from afp.config import FinetuneConfig
+    from afp.trainer import finetune
+
+    p = cfg.policy
+    out = paths.runs[which]
+    afp = {"lam": p.lam, "mode": p.mode} if which == "afp" else {"lam": 0.0, "mode": "off", "monitor": True}
+    fc = FinetuneConfig(
+        adapter=p.adapter, dataset=str(paths.train_set), masks=masks, policy=dict(p.overrides), output_dir=out,
+        steps=p.steps, batch_size=p.batch_size, seed=p.seed, log_every=p.log_every, save_every=max(p.log_every, p.steps // 4),
+        keep_checkpoints=1, optim={"lr": p.lr}, afp=afp,
+    )  # fmt: skip
+    resume = (out / "checkpoints").exists()
+    res = finetune(fc, resume=resume, log=lambda m: print(f"  {m}"))
+    if res.interrupted or res.policy_dir is None:
+        raise KeyboardInterrupt  # the trainer saved a checkpoint; rerunning the demo resumes from it
+    summary = json.loads((out / "summary.json").read_text())
+    return {"policy": str(res.policy_dir), "log": str(out / "log.jsonl"), "curves": str(out / "curves.png"),
+            "steps": res.steps_done, "projections": res.projections,
+            "projection_rate": summary.get("projection_rate"), "first": res.first, "last": res.last,
+            "afp": afp, "masks": masks}
+
+
+def _diagnose_stage(cfg: DemoConfig, paths: DemoPaths, policies: dict[str, str]) -> dict[str, Any]:
+    from afp.diagnose.run import diagnose
+
+    report = diagnose(cfg.policy.adapter, policies, {s: str(paths.diag[s]) for s in SETTINGS}, paths.diagnose,
+                      masks="auto", frames=cfg.eval.diag_frames, seed=0, log=lambda m: print(f"  {m}"))
+    return {"report": str(paths.diagnose / "report.json"), "overlays": str(paths.diagnose / "overlays.png"),
+            "results": report["results"]}
+
+
+def _eval_stage(cfg: DemoConfig, paths: DemoPaths, which: str, setting: str, policy_dir: str) -> dict[str, Any]:
+    from afp.sim.evaluate import evaluate, loader_for_adapter
+
+    out = paths.evals[(which, setting)]
+    loaded = loader_for_adapter(cfg.policy.adapter)(policy_dir, device="cpu")
+    rep = evaluate(loaded, cfg.data.task, setting, cfg.eval.episodes, cfg.eval.seed, out, policy_label=which,
+                   adapter=cfg.policy.adapter, horizon=cfg.eval.horizon,
+                   on_rollout=lambda r: print(f"  {which} {setting} episode {r.episode} (seed {r.seed}): "
+                                              f"{'success' if r.success else 'fail'} in {r.steps} steps"))
+    d = asdict(rep)
+    d["out"] = str(out)
+    return d
+
+
+def machine_facts() -> dict[str, Any]:
+    import os
+
+    import torch
+
+    return {"python": platform.python_version(), "platform": platform.platform(), "cpus": os.cpu_count(),
+            "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
+
+
+def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """Run (or resume) every stage, then write ``report.html`` and ``report.json`` into ``out``."""
+    from afp.demo.report import build_report
+
+    if fresh and out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "demo_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    paths = DemoPaths(out)
+    use_masker = cfg.masks == "predicted"
+    total = 4 + (2 if use_masker else 0) + 2 + 1 + len(POLICIES) * len(SETTINGS)
+    runner = StageRunner(out, cfg.fingerprint(), total, log=log)
+    t_start = time.perf_counter()
+    d = cfg.data
+    collected = {
+        "masker": runner.run("collect_masker", f"collect {d.masker_episodes} labelled ID episodes for the masker",
+                             lambda: _collect_stage(cfg, paths.masker_set, d.masker_episodes, d.masker_seed, "id")),
+        "train": runner.run("collect_train", f"collect {d.train_episodes} ID demonstrations for fine-tuning",
+                            lambda: _collect_stage(cfg, paths.train_set, d.train_episodes, d.train_seed, "id")),
+    }
+    for s in SETTINGS:
+        collected[f"heldout_{s}"] = runner.run(
+            f"collect_heldout_{s}", f"collect {d.diag_episodes} held-out {s.upper()} episodes for the diagnosis",
+            lambda s=s: _collect_stage(cfg, paths.diag[s], d.diag_episodes, d.diag_seed, s))
+    masker: dict[str, Any] = {}
+    if use_masker:
+        masker["train"] = runner.run("masker_train", f"train the mask predictor ({cfg.masker.max_steps} steps)",
+                                     lambda: _masker_train_stage(cfg, paths))
+        masker["predict"] = runner.run("masks_predict", "predict the fine-tuning set's masks",
+                                       lambda: _predict_stage(cfg, paths, masker["train"]["checkpoint"]))
+        masks = str(paths.predicted_masks)
+    else:
+        masks = str(paths.train_set / "afp_masks")
+    runs = {p: runner.run(f"finetune_{p}", f"fine-tune ACT {p} ({cfg.policy.steps} steps)",
+                          lambda p=p: _finetune_stage(cfg, paths, p, masks)) for p in POLICIES}
+    policies = {p: runs[p]["policy"] for p in POLICIES}
+    diag = runner.run("diagnose", "grounding diagnosis on held-out ID and OOD frames",
+                      lambda: _diagnose_stage(cfg, paths, policies))
+    evals = {p: {s: runner.run(f"eval_{p}_{s}", f"roll out {p} in {s.upper()} ({cfg.eval.episodes} episodes)",
+                               lambda p=p, s=s: _eval_stage(cfg, paths, p, s, policies[p])) for s in SETTINGS}
+             for p in POLICIES}
+    result = {
+        "config": cfg.model_dump(mode="json"), "fingerprint": cfg.fingerprint(), "machine": machine_facts(),
+        "collected": collected, "masker": masker, "masks_used": masks, "finetune": runs, "diagnose": diag,
+        "eval": evals, "stages": runner.wall_times(),
+        "wall_seconds_this_invocation": time.perf_counter() - t_start,
+    }
+    result["stages_total_seconds"] = float(np.sum([s["seconds"] for s in result["stages"]]))
+    return build_report(result, paths)

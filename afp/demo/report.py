@@ -1,0 +1,177 @@
+"""The demo's report: ``report.json`` (every number) and one self-contained ``report.html`` (images inline).
+
+The verdict sentences are computed from the numbers and their intervals, never written in advance: if
+the AFP run does not beat the direct run, the report says so.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+from pathlib import Path
+from typing import Any
+
+from afp.atomic import atomic_write_text
+from afp.demo import figures
+
+
+def _fmt_ci(d: dict[str, Any] | None, digits: int = 3) -> str:
+    if not d or d.get("mean") is None or d["mean"] != d["mean"]:
+        return "n/a"
+    return f"{d['mean']:.{digits}f} [{d['lo']:.{digits}f}, {d['hi']:.{digits}f}]"
+
+
+def _fmt_rate(e: dict[str, Any]) -> str:
+    lo, hi = e["wilson95"]
+    return f"{e['successes']}/{e['episodes']} = {e['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def headline(result: dict[str, Any]) -> list[dict[str, str]]:
+    """One row per policy: the numbers the issue asks for, formatted with their 95% intervals."""
+    rows = []
+    diag = result["diagnose"]["results"]
+    for p, run in result["finetune"].items():
+        rate = run.get("projection_rate")
+        rows.append({
+            "policy": p,
+            "Soft-IoU ID": _fmt_ci(diag[p]["id"]["soft_iou"]), "Soft-IoU OOD": _fmt_ci(diag[p]["ood"]["soft_iou"]),
+            "EMD ID": _fmt_ci(diag[p]["id"]["emd"]), "EMD OOD": _fmt_ci(diag[p]["ood"]["emd"]),
+            "success ID": _fmt_rate(result["eval"][p]["id"]), "success OOD": _fmt_rate(result["eval"][p]["ood"]),
+            "PCGrad trigger rate": f"{rate:.2f}" if rate is not None else "-",
+            "final action loss": f"{run['last'].get('action_loss', float('nan')):.4f}",
+        })  # fmt: skip
+    return rows
+
+
+def _overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    return a[0] <= b[1] and b[0] <= a[1]
+
+
+def verdicts(result: dict[str, Any]) -> list[str]:
+    """Plain sentences comparing AFP with direct, each decided by whether the 95% intervals overlap."""
+    out = []
+    diag = result["diagnose"]["results"]
+    for s in ("id", "ood"):
+        a, d = diag["afp"][s]["soft_iou"], diag["direct"][s]["soft_iou"]
+        if a["n"] and d["n"]:
+            sep = not _overlap((a["lo"], a["hi"]), (d["lo"], d["hi"]))
+            better = "higher" if a["mean"] > d["mean"] else "lower"
+            out.append(f"Grounding, {s.upper()}: AFP's Soft-IoU is {better} than direct's ({a['mean']:.3f} vs {d['mean']:.3f}); "
+                       + ("the 95% intervals do not overlap." if sep else "the 95% intervals overlap, so this sample does not separate them."))
+    for s in ("id", "ood"):
+        a, d = result["eval"]["afp"][s], result["eval"]["direct"][s]
+        diff = a["success_rate"] - d["success_rate"]
+        sep = not _overlap(tuple(a["wilson95"]), tuple(d["wilson95"]))
+        verb = "higher" if diff > 0 else ("lower" if diff < 0 else "the same")
+        out.append(f"Success, {s.upper()}: AFP {a['successes']}/{a['episodes']} vs direct {d['successes']}/{d['episodes']} "
+                   f"({verb}{'' if diff == 0 else f' by {abs(diff):.2f}'}); "
+                   + ("the Wilson intervals do not overlap." if sep else "the Wilson intervals overlap: no difference shown at this number of rollouts."))
+    if all(result["eval"][p][s]["successes"] == 0 for p in result["eval"] for s in ("id", "ood")):
+        out.append("Neither policy solved any rollout: at this training budget the success comparison says nothing about AFP.")
+    return out
+
+
+def _img(path: str | Path | None, alt: str, width: str = "100%") -> str:
+    if not path or not Path(path).exists():
+        return f"<p class='missing'>({html.escape(alt)}: not produced)</p>"
+    data = base64.b64encode(Path(path).read_bytes()).decode()
+    return f"<img alt='{html.escape(alt)}' src='data:image/png;base64,{data}' style='max-width:{width}'>"
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    if not rows:
+        return ""
+    head = "".join(f"<th>{html.escape(str(k))}</th>" for k in rows[0])
+    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(v))}</td>" for v in r.values()) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1250px;margin:2em auto;padding:0 1em;color:#222}
+h1{font-size:1.6em} h2{margin-top:1.8em;border-bottom:1px solid #ddd;padding-bottom:.2em}
+table{border-collapse:collapse;margin:.6em 0;font-size:.9em} td,th{border:1px solid #ccc;padding:.3em .6em;text-align:left}
+th{background:#f3f3f3} .note{color:#555;font-size:.92em} .verdict li{margin:.3em 0} .missing{color:#a00}
+code{background:#f5f5f5;padding:0 .25em} .strip{margin:.4em 0} .quick{background:#fff3cd;padding:.6em;border:1px solid #e0c36b}
+"""
+
+
+def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
+    c = result["config"]
+    col = result["collected"]
+    rows = [
+        {"item": "task", "value": f"{c['data']['task']} — \"{col['train']['instruction']}\""},
+        {"item": "cameras, image size", "value": f"{', '.join(c['data']['cameras'])}; {c['data']['size']} px"},
+        {"item": "fine-tuning set", "value": f"{col['train']['episodes']} ID episodes, {col['train']['frames']} frames, seeds {col['train']['kept_seeds'][:1]}.. (expert failures {col['train']['failures']})"},
+        {"item": "masker labelled set", "value": f"{col['masker']['episodes']} ID episodes, seeds from {c['data']['masker_seed']}"},
+        {"item": "held-out diagnosis sets", "value": f"{col['heldout_id']['episodes']} ID + {col['heldout_ood']['episodes']} OOD episodes, same seeds from {c['data']['diag_seed']} (same layouts; OOD adds 3-5 distractors)"},
+        {"item": "masks the AFP run trains on", "value": "predicted by the masker" if c["masks"] == "predicted" else "ground truth (--masks gt)"},
+        {"item": "policy", "value": f"{c['policy']['adapter']} (ACT plugin), overrides {c['policy']['overrides'] or 'none'}"},
+        {"item": "fine-tuning budget (both runs)", "value": f"{c['policy']['steps']} steps, batch {c['policy']['batch_size']}, lr {c['policy']['lr']}, seed {c['policy']['seed']}"},
+        {"item": "AFP run", "value": f"lambda {c['policy']['lam']}, mode {c['policy']['mode']}"},
+        {"item": "rollouts", "value": f"{c['eval']['episodes']} per policy and setting, scene seeds {c['eval']['seed']}.. (identical for both policies), horizon {c['eval']['horizon'] or 'task default'}"},
+        {"item": "diagnosis", "value": f"{c['eval']['diag_frames']} seeded frames per setting, Soft-IoU and EMD vs ground-truth masks, 95% t-intervals"},
+        {"item": "machine", "value": ", ".join(f"{k} {v}" for k, v in result["machine"].items())},
+    ]  # fmt: skip
+    return rows
+
+
+def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
+    """Draw the figures, write ``report.json`` and ``report.html``; return the result with the headline."""
+    cams = result["config"]["data"]["cameras"]
+    fig = paths.figures
+    predicted = Path(result["masker"]["predict"]["store"]) if result.get("masker") else None
+    result["figures"] = {
+        "scenes": str(figures.scenes_figure({s: paths.diag[s] for s in ("id", "ood")}, cams, fig / "scenes.png")),
+        "masks": str(figures.masks_figure(paths.train_set, predicted, cams, fig / "masks.png")),
+        "curves": str(figures.curves_figure({p: Path(r["log"]) for p, r in result["finetune"].items()}, fig / "curves.png")),
+    }
+    result["headline"] = headline(result)
+    result["verdicts"] = verdicts(result)
+    atomic_write_text(paths.out / "report.json", json.dumps(result, indent=2, default=str))
+    atomic_write_text(paths.out / "report.html", render_html(result))
+    return result
+
+
+def render_html(result: dict[str, Any]) -> str:
+    c = result["config"]
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>afp demo report</title><style>{CSS}</style></head><body>",
+             "<h1>afp demo: does AFP reduce shortcut learning here?</h1>"]
+    if c["preset"] == "quick":
+        parts.append("<p class='quick'><b>--quick run</b>: a handful of episodes and optimiser steps. It checks that the "
+                     "pipeline runs end to end; its numbers say nothing about AFP.</p>")
+    parts.append("<h2>Headline: direct vs AFP</h2>" + _table(result["headline"]))
+    parts.append("<p class='note'>Soft-IoU (higher is better) and EMD in token cells (lower is better) against ground-truth "
+                 "masks on held-out frames: mean [95% t-interval]. Success: successes/rollouts = rate [Wilson 95% interval]. "
+                 "PCGrad trigger rate: fraction of AFP steps whose gradients conflicted and were projected.</p>")
+    parts.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in result["verdicts"]) + "</ul>")
+    parts.append("<h2>Setup</h2>" + _table(_setup_rows(result)))
+    parts.append("<h2>Scenes: ID and OOD</h2>" + _img(result["figures"]["scenes"], "scenes"))
+    mk = result.get("masker")
+    if mk:
+        q = mk["predict"]["quality_vs_ground_truth"]
+        parts.append("<h2>Masks: the masker's predictions</h2>"
+                     f"<p>Masker ({c['masker']['preset']} preset, {mk['train']['steps']} steps, backbone {html.escape(str(mk['train']['backbone']))}) "
+                     f"trained on the {result['collected']['masker']['episodes']} labelled episodes only. On the fine-tuning set it never saw: "
+                     f"Soft-IoU vs ground truth {_fmt_ci(q['soft_iou'])}, mean absolute error {_fmt_ci(q['mae'], 4)} over {q['frames']} frames. "
+                     f"Prediction speed {mk['predict']['frames_per_second']:.1f} frames/s.</p>")
+    parts.append(_img(result["figures"]["masks"], "masks"))
+    parts.append("<h2>Attention: where each policy looks</h2><p class='note'>Per camera: ground-truth mask, then the policy's "
+                 "image-token attention (averaged over decoder layers, heads and action queries), on the same held-out frames "
+                 "for both policies; ID and OOD side by side.</p>" + _img(result["diagnose"]["overlays"], "attention overlays"))
+    parts.append("<h2>Training curves</h2>" + _img(result["figures"]["curves"], "curves"))
+    parts.append("<h2>Closed-loop rollouts</h2><p class='note'>Each strip: evenly spaced agentview frames of one rollout; the bar "
+                 "under it is green for success, red for failure.</p>")
+    for p, per in result["eval"].items():
+        for s, e in per.items():
+            parts.append(f"<h3>{html.escape(p)} — {s.upper()}: {html.escape(_fmt_rate(e))}</h3>")
+            for label, strip in figures.rollout_strips(e, 2):
+                parts.append(f"<div class='strip'><div class='note'>{html.escape(label)}</div>{_img(strip, label)}</div>")
+    times = [{"stage": s["title"], "seconds": f"{s['seconds']:.1f}"} for s in result["stages"]]
+    times.append({"stage": "total (all stages)", "seconds": f"{result['stages_total_seconds']:.1f}"})
+    parts.append("<h2>Wall time per stage</h2>" + _table(times))
+    parts.append("<h2>Reproduce</h2><p>The full configuration is in <code>report.json</code> (<code>config</code>) and "
+                 f"<code>demo_config.json</code>; fingerprint <code>{result['fingerprint']}</code>. "
+                 "Every stage's outputs (datasets, masker, both runs with logs and checkpoints, diagnosis, rollouts) are in this folder.</p>")
+    parts.append("</body></html>")
+    return "\n".join(parts)

@@ -1,0 +1,65 @@
+"""Named, timed, resumable stages: what lets a 15-minute demo survive Ctrl-C without redoing finished work.
+
+Each stage's result (a JSON-able dict) and wall time are written to ``<out>/stages.json`` the moment it
+finishes. Running the same demo again (same config fingerprint) returns the stored results of finished
+stages at once and runs only the rest; a different config in the same folder is refused, because mixing
+two configurations in one report would misreport both.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from afp.atomic import atomic_write_text
+
+
+class DemoStateError(RuntimeError):
+    """The output folder belongs to another demo configuration."""
+
+
+class StageRunner:
+    def __init__(self, out: Path, fingerprint: str, total: int, log: Callable[[str], None] = print) -> None:
+        self.out = out
+        self.path = out / "stages.json"
+        self.total = total
+        self.log = log
+        self.index = 0
+        self.state: dict[str, Any] = {"fingerprint": fingerprint, "stages": {}}
+        if self.path.exists():
+            try:
+                saved = json.loads(self.path.read_text())
+            except json.JSONDecodeError as e:
+                raise DemoStateError(f"{self.path} is corrupt ({e}); delete it or pass --fresh") from e
+            if saved.get("fingerprint") != fingerprint:
+                raise DemoStateError(
+                    f"{out} holds a demo run with another configuration; pass --fresh to start over there, "
+                    "or choose another --out"
+                )
+            self.state = saved
+
+    @property
+    def stages(self) -> dict[str, Any]:
+        return self.state["stages"]
+
+    def run(self, name: str, title: str, fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+        """Run ``fn`` unless this stage already finished; record its result and wall time."""
+        self.index += 1
+        head = f"[{self.index}/{self.total}] {title}"
+        done = self.stages.get(name)
+        if done is not None:
+            self.log(f"{head}: done earlier ({done['seconds']:.0f} s), reusing its results")
+            return done["result"]
+        self.log(f"{head} ...")
+        t0 = time.perf_counter()
+        result = fn()
+        seconds = time.perf_counter() - t0
+        self.stages[name] = {"title": title, "seconds": seconds, "result": result}
+        atomic_write_text(self.path, json.dumps(self.state, indent=2))
+        self.log(f"{head}: {seconds:.0f} s")
+        return result
+
+    def wall_times(self) -> list[dict[str, Any]]:
+        return [{"stage": k, "title": v["title"], "seconds": v["seconds"]} for k, v in self.stages.items()]

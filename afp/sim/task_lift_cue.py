@@ -1,0 +1,95 @@
+"""Lift with a shortcut cue: a task built to tempt a policy into looking at the wrong thing.
+
+In the ID scenes (the training distribution) a large yellow cylinder, the *cue*, always stands at the
+same offset from the red cube. A policy can then find the cube by finding the cue, which is bigger and
+easier to see: a spurious correlation, exactly the kind of shortcut AFP is meant to discourage. The cue
+is not task-relevant, so the ground-truth mask leaves it out. In the OOD scenes the cue stands somewhere
+else (never at its ID offset, never near the cube) and the usual 3-5 random distractors are added; a
+policy that learnt the shortcut reaches for where the cube "should" be.
+
+The task layout (cube pose, robot noise) of seed s is the same in ID and OOD, as for every task.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from afp.sim.tasks import TaskSpec, _base_kwargs, _lift_expert
+
+CUE_OFFSET = (0.0, 0.13)  # metres from the cube's centre, ID scenes only
+CUE_SIZE = (0.025, 0.05)  # radius, half height
+CUE_MIN_DISTANCE_OOD = 0.11  # from the cube and from the ID offset position
+CUE_STREAM = 3  # scene_rng stream of the OOD cue placement (0-2 are the layout and distractors)
+
+
+@lru_cache(maxsize=None)
+def lift_cue_class() -> type:
+    from afp.sim.backend import import_robosuite
+
+    import_robosuite()
+    from robosuite.environments.manipulation.lift import Lift
+    from robosuite.models.objects import CylinderObject
+
+    class LiftCue(Lift):
+        def _load_model(self) -> None:
+            super()._load_model()
+            self.cue = CylinderObject(name="cue", size=list(CUE_SIZE), rgba=[0.95, 0.8, 0.1, 1], density=2000.0)
+            self.model.merge_objects([self.cue])
+
+        def _setup_references(self) -> None:
+            super()._setup_references()
+            self.cue_body_id = self.sim.model.body_name2id(self.cue.root_body)
+
+        def _reset_internal(self) -> None:
+            super()._reset_internal()
+            self.sim.forward()  # body positions are stale until the new qpos is propagated
+            cube = self.sim.data.body_xpos[self.cube_body_id]
+            xy = cue_position(getattr(self, "_afp_setting", "id"), getattr(self, "_afp_seed", 0), cube[:2],
+                              np.asarray(self.table_offset[:2]))
+            z = self.table_offset[2] + CUE_SIZE[1] + 0.002
+            self.sim.data.set_joint_qpos(self.cue.joints[0], np.array([xy[0], xy[1], z, 1.0, 0.0, 0.0, 0.0]))
+            self.sim.forward()
+
+    return LiftCue
+
+
+def cue_position(setting: str, seed: int, cube_xy: np.ndarray, table_xy: np.ndarray) -> np.ndarray:
+    """ID: the fixed offset from the cube. OOD: a seeded spot away from both the cube and that offset."""
+    cube_xy = np.asarray(cube_xy, float)
+    at_offset = cube_xy + np.asarray(CUE_OFFSET)
+    if setting == "id":
+        return at_offset
+    from afp.sim.scene import scene_rng
+
+    rng = scene_rng(seed, CUE_STREAM)
+    for _ in range(1000):
+        xy = np.asarray(table_xy, float) + rng.uniform([-0.18, -0.25], [0.12, 0.25])
+        if np.linalg.norm(xy - cube_xy) >= CUE_MIN_DISTANCE_OOD and np.linalg.norm(xy - at_offset) >= CUE_MIN_DISTANCE_OOD:
+            return xy
+    raise RuntimeError("no OOD cue position found")  # cannot happen for the table and ranges above
+
+
+def _env():
+    from afp.sim.envs import uniform_sampler
+
+    kw = _base_kwargs()
+    kw["placement_initializer"] = uniform_sampler("ObjectSampler", None, [-0.10, 0.10], [-0.10, 0.08], (0, 0, 0.8))
+    return lift_cue_class(), kw
+
+
+TASK = TaskSpec(
+    name="lift_cue",
+    title="Lift (shortcut cue)",
+    instruction="lift the red cube",
+    horizon=120,
+    relevant_prefixes=("cube_",),
+    keepout_bodies=("cube_main", "cue_main"),
+    env_factory=_env,
+    expert_factory=_lift_expert,
+    init_distribution=(
+        "cube x in +-0.10, y in [-0.10, 0.08] m, yaw uniform; ID: a yellow cylinder (not relevant) always 0.13 m "
+        "to the cube's +y side; OOD: the cylinder >= 0.11 m from the cube and from that offset, plus 3-5 distractors"
+    ),
+)

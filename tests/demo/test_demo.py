@@ -1,0 +1,108 @@
+"""`afp demo --quick` end to end (the README's main job, at CI size), its report, resume and bad input."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from afp.cli.main import app
+from afp.demo.config import demo_config
+from afp.demo.report import verdicts
+
+
+@pytest.fixture(scope="module")
+def quick_demo(tmp_path_factory) -> tuple[Path, str]:
+    out = tmp_path_factory.mktemp("demo") / "quick"
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    return out, r.output
+
+
+def test_quick_demo_runs_every_stage_and_prints_the_headline(quick_demo):
+    out, output = quick_demo
+    stages = json.loads((out / "stages.json").read_text())["stages"]
+    assert list(stages) == ["collect_masker", "collect_train", "collect_heldout_id", "collect_heldout_ood", "masker_train",
+                            "masks_predict", "finetune_direct", "finetune_afp", "diagnose",
+                            "eval_direct_id", "eval_direct_ood", "eval_afp_id", "eval_afp_ood"]
+    assert all(s["seconds"] > 0 for s in stages.values())
+    for word in ("direct", "afp", "Soft-IoU", "success", "report.html"):
+        assert word in output
+
+
+def test_quick_demo_report_holds_the_numbers_and_inline_pictures(quick_demo):
+    out, _ = quick_demo
+    report = json.loads((out / "report.json").read_text())
+    assert [r["policy"] for r in report["headline"]] == ["direct", "afp"]
+    for p in ("direct", "afp"):
+        for s in ("id", "ood"):
+            e = report["eval"][p][s]
+            assert e["episodes"] == 1 and e["seed"] == 1000 and 0 <= e["wilson95"][0] <= e["wilson95"][1] <= 1
+            d = report["diagnose"]["results"][p][s]
+            assert d["soft_iou"]["n"] > 0 and 0 <= d["soft_iou"]["mean"] <= 1 and d["emd"]["mean"] >= 0
+    afp_run, direct_run = report["finetune"]["afp"], report["finetune"]["direct"]
+    assert 0 <= afp_run["projection_rate"] <= 1 and direct_run["projection_rate"] is None
+    assert "afp_loss" in direct_run["last"]  # measured (monitor) in the direct run, for the curves
+    q = report["masker"]["predict"]["quality_vs_ground_truth"]
+    assert q["frames"] > 0 and 0 <= q["soft_iou"]["mean"] <= 1
+    assert report["masks_used"].endswith("masks_predicted")
+    html = (out / "report.html").read_text()
+    assert len(re.findall(r"src='data:image/png;base64,", html)) >= 8  # scenes, masks, overlays, curves, strips
+    assert "not produced" not in html and "quick run" in html
+    assert "src='http" not in html and "src='file" not in html  # self-contained
+
+
+def test_rerun_resumes_every_finished_stage(quick_demo):
+    out, _ = quick_demo
+    before = json.loads((out / "stages.json").read_text())
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert r.output.count("done earlier") == 13 and " ...\n" not in r.output  # no stage started again
+    assert json.loads((out / "stages.json").read_text()) == before
+
+
+def test_another_config_in_the_same_folder_is_refused(quick_demo):
+    out, _ = quick_demo
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out), "--set", "policy.lam=3"])
+    assert r.exit_code == 1 and "another configuration" in r.output and "--fresh" in r.output
+
+
+def test_bad_options_are_named(tmp_path):
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(tmp_path / "x"), "--masks", "sam"])
+    assert r.exit_code == 2 and "--masks" in r.output
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(tmp_path / "x"), "--set", "policy.stepz=3"])
+    assert r.exit_code == 1 and "stepz" in r.output
+
+
+def test_verdicts_follow_the_intervals():
+    """The report's sentences are decided by the numbers: overlapping intervals never claim a difference."""
+    def ev(k, n, lo, hi):
+        return {"successes": k, "episodes": n, "success_rate": k / n, "wilson95": [lo, hi]}
+
+    def ci(m, lo, hi):
+        return {"mean": m, "lo": lo, "hi": hi, "n": 10}
+
+    result = {
+        "diagnose": {"results": {
+            "afp": {"id": {"soft_iou": ci(0.5, 0.45, 0.55)}, "ood": {"soft_iou": ci(0.30, 0.2, 0.4)}},
+            "direct": {"id": {"soft_iou": ci(0.2, 0.15, 0.25)}, "ood": {"soft_iou": ci(0.33, 0.25, 0.41)}}}},
+        "eval": {"afp": {"id": ev(9, 10, 0.6, 0.98), "ood": ev(8, 10, 0.49, 0.94)},
+                 "direct": {"id": ev(9, 10, 0.6, 0.98), "ood": ev(1, 10, 0.02, 0.4)}},
+    }  # fmt: skip
+    v = verdicts(result)
+    assert "higher" in v[0] and "do not overlap" in v[0]
+    assert "lower" in v[1] and "overlap, so this sample does not separate" in v[1]
+    assert "the same" in v[2] and "no difference shown" in v[2]
+    assert "higher by 0.70" in v[3] and "do not overlap" in v[3]
+    assert not any("Neither policy" in x for x in v)
+
+
+def test_presets_differ_only_in_size_and_hash_differently():
+    full, quick = demo_config(), demo_config(quick=True)
+    assert full.preset == "full" and quick.preset == "quick"
+    assert quick.policy.steps < full.policy.steps and quick.data.train_episodes < full.data.train_episodes
+    assert quick.policy.lam == full.policy.lam and quick.data.task == full.data.task
+    assert full.fingerprint() != quick.fingerprint() == demo_config(quick=True).fingerprint()

@@ -1,0 +1,62 @@
+"""Lift with a shortcut cue: the cue sits at its fixed offset in ID, elsewhere in OOD, and is never relevant."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from afp.sim.episode import make_env, run_expert
+from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, hard_mask
+from afp.sim.render import SceneRenderer
+from afp.sim.task_lift_cue import CUE_MIN_DISTANCE_OOD, CUE_OFFSET, cue_position
+from afp.sim.tasks import get_task
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make_env(get_task("lift_cue"))
+    yield e
+    e.close()
+
+
+def _xy(env, body: str) -> np.ndarray:
+    return env.sim.data._data.xpos[env.sim.model._model.body(body).id][:2].copy()
+
+
+def test_id_cue_keeps_its_offset_and_ood_moves_it(env):
+    for seed in (0, 1, 2):
+        env.afp_reset(seed, "id")
+        cube, cue = _xy(env, "cube_main"), _xy(env, "cue_main")
+        np.testing.assert_allclose(cue - cube, CUE_OFFSET, atol=2e-3)
+        env.afp_reset(seed, "ood")
+        np.testing.assert_allclose(_xy(env, "cube_main"), cube, atol=1e-6)  # same layout in both settings
+        cue_ood = _xy(env, "cue_main")
+        assert np.linalg.norm(cue_ood - cube) >= CUE_MIN_DISTANCE_OOD - 2e-3
+        assert np.linalg.norm(cue_ood - (cube + CUE_OFFSET)) >= CUE_MIN_DISTANCE_OOD - 2e-3
+        assert len(env.afp_distractor_names) >= 3
+
+
+def test_ood_cue_positions_are_seeded():
+    a = cue_position("ood", 7, np.zeros(2), np.zeros(2))
+    np.testing.assert_array_equal(a, cue_position("ood", 7, np.zeros(2), np.zeros(2)))
+    assert not np.allclose(a, cue_position("ood", 8, np.zeros(2), np.zeros(2)))
+
+
+def test_cue_is_visible_but_not_relevant(env):
+    task = get_task("lift_cue")
+    env.afp_reset(0, "id")
+    model = env.sim.model._model
+    r = SceneRenderer(model, 96, 96)
+    geom = r.render(env.sim.data._data, "agentview").geom
+    r.close()
+    cue = np.isin(geom, geoms_with_prefixes(model, ("cue_",)))
+    cube = np.isin(geom, geoms_with_prefixes(model, ("cube_",)))
+    assert cue.sum() > cube.sum() > 4  # the cue is the bigger, easier target
+    m = hard_mask(geom, geom_relevance_lut(model, task.mask_prefixes))
+    assert m[cue].max() == 0.0 and m[cube].min() == 1.0
+
+
+def test_expert_lifts_the_cube_despite_the_cue(env):
+    task = get_task("lift_cue")
+    assert run_expert(env, task, 0, "id").success
+    assert run_expert(env, task, 0, "ood").success
