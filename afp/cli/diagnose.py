@@ -23,7 +23,7 @@ def _pairs(items: list[str], what: str) -> dict[str, str]:
 def diagnose_cmd(
     adapter: Annotated[str, typer.Option("--adapter", "-a", help="Adapter of the policies.")],
     policy: Annotated[list[str], typer.Option("--policy", "-p", help="LABEL=DIR of a saved policy; repeat to compare.")],
-    data: Annotated[list[str], typer.Option("--data", help="SETTING=DATASET (e.g. id=data/id ood=data/ood); repeatable.")],
+    data: Annotated[list[str], typer.Option("--data", help="SETTING=DATASET or SETTING=sim:TASK[:EPISODES[:SIZE[:SEED]]] (e.g. ood=sim:lift_cue); repeatable.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Folder for report.json and overlays.png.")],
     masks: Annotated[Optional[str], typer.Option(help="Mask store, 'feature' or 'auto' (the dataset's own store).")] = "auto",
     frames: Annotated[int, typer.Option(help="Frames scored per setting (seeded sample).")] = 64,
@@ -38,9 +38,22 @@ def diagnose_cmd(
     from afp.diagnose.run import diagnose, format_table
     from afp.plugins import AdapterUnavailableError, UnknownAdapterError
 
+    from afp.diagnose.sim_source import is_sim_spec, materialise, parse_sim_spec
+    from afp.extras import MissingExtraError
+    from afp.sim.collect import CollectError
+
     console = Console(soft_wrap=True)
     try:
-        report = diagnose(adapter, _pairs(policy, "policy"), _pairs(data, "data"), out, masks=masks, frames=frames,
+        datasets = _pairs(data, "data")
+        for label, value in list(datasets.items()):
+            if is_sim_spec(value):
+                console.print(f"collecting {label} frames from the simulator ({value}) ...")
+                datasets[label] = materialise(parse_sim_spec(label, value), out / "sim_data")
+    except (ValueError, KeyError, CollectError, MissingExtraError) as e:
+        console.print(f"[red]error: {e}[/red]")
+        raise typer.Exit(2 if isinstance(e, KeyError) else 1) from e
+    try:
+        report = diagnose(adapter, _pairs(policy, "policy"), datasets, out, masks=masks, frames=frames,
                           seed=seed, batch_size=batch_size, log=lambda m: console.print(m))
     except UnknownAdapterError as e:
         console.print(f"[red]error: {e}[/red]")

@@ -22,7 +22,7 @@ class _Strict(BaseModel):
 class DataPlan(_Strict):
     """Which scripted episodes are collected. Seed ranges never overlap, so no set leaks into another."""
 
-    task: str = "lift"
+    task: str = "lift_cue"
     size: int = Field(96, ge=32, le=256, description="square camera images, pixels")
     cameras: list[str] = Field(default_factory=lambda: ["agentview", "robot0_eye_in_hand"])
     train_episodes: int = Field(30, ge=1, description="ID demonstrations the policies are fine-tuned on")
@@ -48,7 +48,7 @@ class PolicyPlan(_Strict):
     """The one small policy (the ACT plugin) and the fine-tuning budget both runs share."""
 
     adapter: str = "act"
-    steps: int = Field(1500, ge=1)
+    steps: int = Field(1000, ge=1)
     batch_size: int = Field(8, ge=1)
     lr: float = 3e-4
     seed: int = 0

@@ -101,7 +101,6 @@ def _predict_stage(cfg: DemoConfig, paths: DemoPaths, checkpoint: str) -> dict[s
 
 def mask_quality(predicted: Path, truth: Path) -> dict[str, Any]:
     """Per-frame Soft-IoU and mean absolute error of predicted vs ground-truth masks, mean and 95% CI."""
-    import torch
 
     from afp.diagnose.stats import mean_ci
     from afp.mask_store import MaskStore

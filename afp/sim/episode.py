@@ -39,7 +39,7 @@ def robot_state(env) -> np.ndarray:
     """float32 [9]: eef position, eef orientation (w, x, y, z) and the two gripper finger joints."""
     import mujoco
 
-    m, d = env.sim.model._model, env.sim.data._data
+    d = env.sim.data._data
     site = env.robots[0].eef_site_id["right"]
     quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, d.site_xmat[site])

@@ -92,8 +92,12 @@ def _strip_to_invisible(obj, body_name: str) -> None:
             geom.set("density", "1")
 
 
-def drawer_cabinet_object(name: str = "cabinet"):
+def drawer_cabinet_object(name: str = "cabinet", side_wall_half_height: float | None = None):
     """A cabinet with a sliding drawer (joint ``<name>_drawer_slide``, 0 = closed, + = open, metres).
+
+    ``side_wall_half_height`` overrides the drawer's side and back walls (default
+    ``CABINET["drawer_side_half_height"]``): a small load grasped low needs lower walls, since the
+    hand's 0.21 m length reaches past them.
 
     Bodies: ``<name>_root`` (free), ``<name>_housing_root``, ``<name>_drawer_root`` (slides along the
     cabinet's +y), ``<name>_sweep_root`` (the invisible keep-out box in front of the drawer).
@@ -118,7 +122,7 @@ def drawer_cabinet_object(name: str = "cabinet"):
     )
     dx, dy, dz = CABINET["drawer_half"]
     q = CABINET["drawer_plate"]
-    sh = CABINET["drawer_side_half_height"]
+    sh = CABINET["drawer_side_half_height"] if side_wall_half_height is None else float(side_wall_half_height)
     fx, fy = CABINET["front_plate"]
     fz = (hz - 0.002 - (DRAWER["drawer_z"] - dz)) / 2  # from the drawer's floor to just below the top
     bx, by, bz = CABINET["handle_bar_half"]

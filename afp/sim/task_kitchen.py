@@ -65,7 +65,6 @@ def stove_object(name: str = "stove"):
 
     import_robosuite()
     from robosuite.models.objects import BoxObject, CompositeBodyObject, CompositeObject
-    from robosuite.utils.mjcf_utils import array_to_string
 
     sx, sy, sz = KITCHEN["stove_half"]
     hh = KITCHEN["stove_base_half_height"]

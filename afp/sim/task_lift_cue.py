@@ -8,6 +8,9 @@ else (never at its ID offset, never near the cube) and the usual 3-5 random dist
 policy that learnt the shortcut reaches for where the cube "should" be.
 
 The task layout (cube pose, robot noise) of seed s is the same in ID and OOD, as for every task.
+The cube's range (+-5 cm) is narrower than ``lift``'s (+-10 cm) so that a small policy trained for
+minutes on a CPU can learn the task at all (``afp demo`` uses it); the cue's offset is larger than that
+range, so cube and cue never touch.
 """
 
 from __future__ import annotations
@@ -16,8 +19,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from afp.sim.tasks import TaskSpec, _base_kwargs, _lift_expert
+from afp.sim.taskspec import TaskSpec, base_kwargs
 
+CUBE_RANGE = (-0.05, 0.05)  # metres, x and y around the table centre: narrower than `lift` (see the docstring)
 CUE_OFFSET = (0.0, 0.13)  # metres from the cube's centre, ID scenes only
 CUE_SIZE = (0.025, 0.05)  # radius, half height
 CUE_MIN_DISTANCE_OOD = 0.11  # from the cube and from the ID offset position
@@ -71,11 +75,17 @@ def cue_position(setting: str, seed: int, cube_xy: np.ndarray, table_xy: np.ndar
     raise RuntimeError("no OOD cue position found")  # cannot happen for the table and ranges above
 
 
+def _expert(sim):
+    from afp.sim.tasks import _lift_expert  # the registry imports this module: import it lazily
+
+    return _lift_expert(sim)
+
+
 def _env():
     from afp.sim.envs import uniform_sampler
 
-    kw = _base_kwargs()
-    kw["placement_initializer"] = uniform_sampler("ObjectSampler", None, [-0.10, 0.10], [-0.10, 0.08], (0, 0, 0.8))
+    kw = base_kwargs()
+    kw["placement_initializer"] = uniform_sampler("ObjectSampler", None, list(CUBE_RANGE), list(CUBE_RANGE), (0, 0, 0.8))
     return lift_cue_class(), kw
 
 
@@ -87,9 +97,9 @@ TASK = TaskSpec(
     relevant_prefixes=("cube_",),
     keepout_bodies=("cube_main", "cue_main"),
     env_factory=_env,
-    expert_factory=_lift_expert,
+    expert_factory=_expert,
     init_distribution=(
-        "cube x in +-0.10, y in [-0.10, 0.08] m, yaw uniform; ID: a yellow cylinder (not relevant) always 0.13 m "
+        "cube xy uniform in +-0.05 m, yaw uniform; ID: a yellow cylinder (not relevant) always 0.13 m "
         "to the cube's +y side; OOD: the cylinder >= 0.11 m from the cube and from that offset, plus 3-5 distractors"
     ),
 )

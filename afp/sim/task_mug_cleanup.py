@@ -18,7 +18,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from afp.sim.tasks import TaskSpec, _base_kwargs
+from afp.sim.taskspec import TaskSpec, base_kwargs
 
 CABINET_X, CABINET_Y = (0.16, 0.20), (-0.18, -0.14)  # from the table centre (metres); yaw fixed
 MUG_X, MUG_Y = (-0.16, -0.06), (-0.16, 0.22)  # yaw uniform; this box never meets the open drawer's path
@@ -123,7 +123,8 @@ def mug_cleanup_class() -> type:
             v = self.mug_variant
             local = point_in_drawer(Sim(self), self.sim.data.body_xpos[self.mug_body_id])
             inside_x = abs(local[0]) < DRAWER["interior_half_x"] - 0.5 * v.radius
-            inside_y = DRAWER["interior_back"] - DRAWER["drawer_y"] + 0.5 * v.radius < local[1] < DRAWER["front_inner"] - DRAWER["drawer_y"] - 0.5 * v.radius
+            back, front = DRAWER["interior_back"] - DRAWER["drawer_y"], DRAWER["front_inner"] - DRAWER["drawer_y"]
+            inside_y = back + 0.5 * v.radius < local[1] < front - 0.5 * v.radius
             inside_z = 0.0 < local[2] < DRAWER["ceiling"] - DRAWER["floor_top"]
             return bool(inside_x and inside_y and inside_z)
 
@@ -137,7 +138,7 @@ def mug_cleanup_class() -> type:
 
 
 def _env():
-    return mug_cleanup_class(), _base_kwargs()
+    return mug_cleanup_class(), base_kwargs()
 
 
 def mug_pick_yaw(mug: str = "mug_root", cabinet: str = "cabinet"):

@@ -9,51 +9,14 @@ stated per task below.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
 from importlib import resources
-from typing import Any, Callable
 
 import numpy as np
 
-from afp.sim.masks import ROBOT_PREFIXES
-
-DEFAULT_CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
-CONTROL_FREQ = 20
-
-
-@dataclass(frozen=True)
-class TaskSpec:
-    name: str
-    title: str
-    instruction: str
-    horizon: int
-    relevant_prefixes: tuple[str, ...]  # body-name prefixes of the task objects (the robot is added)
-    keepout_bodies: tuple[str, ...]  # bodies OOD distractors must keep clear of
-    env_factory: Callable[[], tuple[type, dict[str, Any]]] = field(repr=False)
-    expert_factory: Callable[[Any], Any] = field(repr=False)  # Sim -> PhaseMachine
-    exclude_distractors: tuple[str, ...] = ()
-    cameras: tuple[str, ...] = DEFAULT_CAMERAS
-    init_distribution: str = ""
-
-    @property
-    def mask_prefixes(self) -> tuple[str, ...]:
-        """Everything that counts as relevant in the ground-truth mask: task objects, arm, gripper."""
-        return self.relevant_prefixes + ROBOT_PREFIXES
-
+from afp.sim.taskspec import CONTROL_FREQ, DEFAULT_CAMERAS, TaskSpec, base_kwargs  # noqa: F401 (re-exported)
 
 # -- environments --------------------------------------------------------------------------------------
-def _base_kwargs() -> dict[str, Any]:
-    return dict(
-        robots="Panda",
-        has_renderer=False,
-        has_offscreen_renderer=False,
-        use_camera_obs=False,
-        use_object_obs=False,
-        reward_shaping=False,
-        control_freq=CONTROL_FREQ,
-        ignore_done=True,
-        hard_reset=False,
-    )
+_base_kwargs = base_kwargs
 
 
 def _lift_env():

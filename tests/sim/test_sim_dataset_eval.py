@@ -169,3 +169,33 @@ def test_afp_finetune_trains_on_collected_data_and_eval_runs_the_result(dataset,
     r = CliRunner().invoke(app, ["eval", "--policy", str(res.policy_dir), "--task", "lift", "--episodes", "1", "--horizon", "4", "--out", str(tmp_path / "eval")])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "eval" / "results.json").read_text())["episodes"] == 1
+
+
+def test_diagnose_reads_frames_straight_from_the_simulator(tiny_act, tmp_path):
+    """`afp diagnose --data id=sim:lift:1:64 --data ood=sim:lift:1:64`: collected once, same layouts, reused."""
+    from afp.cli.main import app as afp_app
+
+    out = tmp_path / "diag"
+    args = ["diagnose", "--adapter", "act", "--policy", f"p={tiny_act}", "--data", "id=sim:lift:1:64:4",
+            "--data", "ood=sim:lift:1:64:4", "--out", str(out), "--frames", "6"]
+    r = CliRunner().invoke(afp_app, args)
+    assert r.exit_code == 0, r.output
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["results"]["p"]) == {"id", "ood"} and rep["results"]["p"]["ood"]["soft_iou"]["n"] == 6
+    ood = json.loads((out / "sim_data" / "ood" / "afp_sim.json").read_text())
+    idd = json.loads((out / "sim_data" / "id" / "afp_sim.json").read_text())
+    assert ood["kept_seeds"] == idd["kept_seeds"] == [4] and ood["setting"] == "ood"
+    r = CliRunner().invoke(afp_app, args)
+    assert r.exit_code == 0 and "collecting" in r.output  # announced, but the stamp means nothing is re-simulated
+    assert json.loads((out / "sim_data" / "ood" / "afp_sim.json").read_text()) == ood
+
+
+def test_sim_sources_are_checked():
+    from afp.diagnose.sim_source import SimSource, parse_sim_spec
+
+    assert parse_sim_spec("ood", "sim:lift_cue") == SimSource("lift_cue", "ood")
+    assert parse_sim_spec("id", "sim:lift:2:64:9") == SimSource("lift", "id", 2, 64, 9)
+    for label, spec, msg in (("ood", "sim:", "name a task"), ("train", "sim:lift", "label id or ood"),
+                             ("id", "sim:lift:two", "integers"), ("id", "sim:lift:1:2:3:4", "expected")):
+        with pytest.raises(ValueError, match=msg):
+            parse_sim_spec(label, spec)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from afp.sim.tasks import get_task  # the registry first: it imports the task module  # isort: skip
+from afp.sim.tasks import get_task
 from afp.sim.episode import make_env, run_expert
 from afp.sim.experts import Sim
 from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, soft_mask
