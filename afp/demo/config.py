@@ -48,7 +48,7 @@ class PolicyPlan(_Strict):
     """The one small policy (the ACT plugin) and the fine-tuning budget both runs share."""
 
     adapter: str = "act"
-    steps: int = Field(1000, ge=1)
+    steps: int = Field(700, ge=1)
     batch_size: int = Field(8, ge=1)
     lr: float = 3e-4
     seed: int = 0

@@ -253,7 +253,11 @@ def _mug_to_tray(first_index: int) -> list:
 
 
 def _pod_to_holder(first_index: int) -> list:
-    """Pod out of the open drawer into the holder, fingers along x (along the drawer front, and away from the lid)."""
+    """Pod out of the open drawer into the holder, fingers along x (along the drawer front, away from the lid).
+
+    The lift goes straight up far enough for the pod to clear the drawer's front plate: a pod that
+    brushes it turns about the line between the finger pads and lands tilted, holding the lid open.
+    """
     from afp.sim.envs import COFFEE
     from afp.sim.experts import carry, pick_and_place
 
@@ -270,7 +274,8 @@ def _pod_to_holder(first_index: int) -> list:
 
 
 def _rising(held, goal, full_within: float = 0.12, slope: float = 0.5):
-    """``goal``, but lower while the held object is still far from it (never below where it is now).
+    """``goal``, but lower while the held object is still far from it (yet never below the lower of
+    ``goal`` and where the object is now, so it only climbs or holds its height).
 
     The drawer's far corner is near the Panda's reach: rising to the carry height there straightens
     the elbow into its limit and the arm stalls. Climbing as the object comes closer keeps it in reach
