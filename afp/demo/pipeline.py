@@ -59,16 +59,11 @@ def _collect_stage(cfg: DemoConfig, out: Path, episodes: int, seed: int, setting
     with Progress(TextColumn("  {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                   TimeElapsedColumn()) as bar:
         job = bar.add_task(f"{d.task} {setting} seeds {seed}+", total=episodes, info="")
-        report = collect(config, out, workers=collect_workers(d.workers, episodes), overwrite=True,
+        report = collect(config, out, workers=d.workers, overwrite=True,
                          on_attempt=lambda s, ok, kept, failed: bar.update(job, completed=kept, info=f"expert failures {failed}"))
     return {"path": str(out), "episodes": report.episodes, "frames": report.frames, "failures": report.failures,
             "kept_seeds": report.kept_seeds, "failed_seeds": report.failed_seeds, "setting": setting,
             "instruction": report.instruction}
-
-
-def collect_workers(workers: int, episodes: int) -> int:
-    """Worker processes worth starting: each costs ~15 s of start-up (robosuite, EGL), an ID episode ~2 s."""
-    return max(1, min(workers, episodes // 10))
 
 
 def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:

@@ -136,12 +136,56 @@ def uniform_sampler(name: str, objects: Sequence, x_range, y_range, reference_po
     )
 
 
+def robot_on_table(env):
+    """Load the robot, put its base at the table's edge and return the table arena.
+
+    The first half of every robosuite table-top ``_load_model``; calling ``Stack._load_model`` itself would
+    also add Stack's two cubes, which afp's own scenes do not want. ``env`` must be a Stack subclass.
+    """
+    from robosuite.environments.manipulation.stack import Stack
+    from robosuite.models.arenas import TableArena
+
+    super(Stack, env)._load_model()
+    xpos = env.robots[0].robot_model.base_xpos_offset["table"](env.table_full_size[0])
+    env.robots[0].robot_model.set_base_xpos(xpos)
+    arena = TableArena(table_full_size=env.table_full_size, table_friction=env.table_friction, table_offset=env.table_offset)
+    arena.set_origin([0, 0, 0])
+    return arena
+
+
+@lru_cache(maxsize=None)
+def table_top_class() -> type:
+    """robosuite's Stack without its cubes: the base class of every scene afp builds from primitives.
+
+    Stack brings the robot, the table and the episode bookkeeping; its cube references, observables and
+    dense reward are skipped (afp reads state from the simulator directly, and the reward is the sparse
+    success). Subclasses build their objects in ``_load_model`` (starting with :func:`robot_on_table`)
+    and define ``_check_success``.
+    """
+    import_robosuite()
+    from robosuite.environments.manipulation.stack import Stack
+
+    class TableTop(Stack):
+        def _setup_references(self) -> None:
+            super(Stack, self)._setup_references()
+
+        def _setup_observables(self):
+            return super(Stack, self)._setup_observables()
+
+        def visualize(self, vis_settings):
+            super(Stack, self).visualize(vis_settings=vis_settings)
+
+        def reward(self, action=None) -> float:
+            return float(self._check_success())
+
+    return TableTop
+
+
 @lru_cache(maxsize=None)
 def stack_three_class() -> type:
     """Stack Three: robosuite's Stack with a third cube; stack B <- A <- C (bottom to top)."""
     import_robosuite()
     from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.objects import BoxObject
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.mjcf_utils import CustomMaterial
@@ -149,11 +193,7 @@ def stack_three_class() -> type:
     class StackThree(Stack):
         def _load_model(self) -> None:
             # Stack._load_model builds a two-cube task; start from the robot-only base instead.
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             tex = {"type": "cube"}
             mat = {"texrepeat": "1 1", "specular": "0.4", "shininess": "0.1"}
             cubes = []
@@ -235,18 +275,12 @@ def three_piece_assembly_class() -> type:
     a block with a smaller socket on top, and a small block; all three placed at random (D1-style).
     """
     import_robosuite()
-    from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.objects import BoxObject
     from robosuite.models.tasks import ManipulationTask
 
-    class ThreePieceAssembly(Stack):
+    class ThreePieceAssembly(table_top_class()):
         def _load_model(self) -> None:
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             self.base = socket_object("assembly_base", rgba=(0.35, 0.35, 0.4, 1), density=3000.0, **ASSEMBLY["base"])
             self.piece1 = socket_object("piece1", rgba=(0.9, 0.55, 0.1, 1), density=300.0, **ASSEMBLY["piece1"])
             h = ASSEMBLY["piece2_half"]
@@ -260,17 +294,8 @@ def three_piece_assembly_class() -> type:
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=objects)
 
         def _setup_references(self) -> None:
-            super(Stack, self)._setup_references()
+            super()._setup_references()
             self.part_body_ids = {o.name: self.sim.model.body_name2id(o.root_body) for o in (self.base, self.piece1, self.piece2)}
-
-        def _setup_observables(self):
-            return super(Stack, self)._setup_observables()
-
-        def visualize(self, vis_settings):
-            super(Stack, self).visualize(vis_settings=vis_settings)
-
-        def reward(self, action=None) -> float:
-            return float(self._check_success())
 
         def _check_success(self) -> bool:
             pos = {k: self.sim.data.body_xpos[i] for k, i in self.part_body_ids.items()}
@@ -331,19 +356,13 @@ def coffee_machine_object(name: str = "coffee_machine"):
 def coffee_class() -> type:
     """Coffee: put the pod into the machine's holder and close the lid (our own primitive-built machine)."""
     import_robosuite()
-    from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.objects import CylinderObject
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.placement_samplers import SequentialCompositeSampler
 
-    class Coffee(Stack):
+    class Coffee(table_top_class()):
         def _load_model(self) -> None:
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             self.machine = coffee_machine_object()
             r, hh = COFFEE["pod"]
             self.pod = CylinderObject(name="pod", size=[r, hh], rgba=[0.55, 0.35, 0.15, 1], density=300.0, friction=[1.5, 0.005, 0.0001])
@@ -359,16 +378,10 @@ def coffee_class() -> type:
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r_.robot_model for r_ in self.robots], mujoco_objects=[self.machine, self.pod])
 
         def _setup_references(self) -> None:
-            super(Stack, self)._setup_references()
+            super()._setup_references()
             self.machine_body_id = self.sim.model.body_name2id(self.machine.root_body)
             self.pod_body_id = self.sim.model.body_name2id(self.pod.root_body)
             self.lid_joint = [j for j in self.sim.model.joint_names if j and j.endswith("lid_hinge")][0]
-
-        def _setup_observables(self):
-            return super(Stack, self)._setup_observables()
-
-        def visualize(self, vis_settings):
-            super(Stack, self).visualize(vis_settings=vis_settings)
 
         def _reset_internal(self) -> None:
             super()._reset_internal()
@@ -378,9 +391,6 @@ def coffee_class() -> type:
         @property
         def lid_angle(self) -> float:
             return float(self.sim.data.get_joint_qpos(self.lid_joint))
-
-        def reward(self, action=None) -> float:
-            return float(self._check_success())
 
         def _check_success(self) -> bool:
             holder = self.sim.data.body_xpos[self.machine_body_id]

@@ -100,13 +100,11 @@ def coffee_preparation_class() -> type:
     from afp.sim.backend import import_robosuite
 
     import_robosuite()
-    from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.objects import CylinderObject
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.placement_samplers import SequentialCompositeSampler, UniformRandomSampler
 
-    from afp.sim.envs import COFFEE, uniform_sampler
+    from afp.sim.envs import COFFEE, robot_on_table, table_top_class, uniform_sampler
     from afp.sim.experts import Sim
     from afp.sim.props_drawer_mug import DRAWER, MUG_VARIANTS, cabinet_point, drawer_cabinet_object, drawer_opening, mug_object
 
@@ -119,13 +117,9 @@ def coffee_preparation_class() -> type:
             ensure_object_boundary_in_range=False, ensure_valid_placement=check, reference_pos=table, z_offset=0.002,
         )  # fmt: skip
 
-    class CoffeePreparation(Stack):
+    class CoffeePreparation(table_top_class()):
         def _load_model(self) -> None:
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             self.machine = coffee_station_object("coffee_machine")
             self.cabinet = drawer_cabinet_object("cabinet", side_wall_half_height=DRAWER_WALL_HALF_HEIGHT)
             self.mug_variant = mug_variant
@@ -149,18 +143,12 @@ def coffee_preparation_class() -> type:
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r_.robot_model for r_ in self.robots], mujoco_objects=objects)
 
         def _setup_references(self) -> None:
-            super(Stack, self)._setup_references()
+            super()._setup_references()
             self.machine_body_id = self.sim.model.body_name2id(self.machine.root_body)
             self.pod_body_id = self.sim.model.body_name2id(self.pod.root_body)
             self.mug_body_id = self.sim.model.body_name2id(self.mug.root_body)
             self.lid_joint = "coffee_machine_lid_hinge"
             self.drawer_joint = "cabinet_drawer_slide"
-
-        def _setup_observables(self):
-            return super(Stack, self)._setup_observables()
-
-        def visualize(self, vis_settings):
-            super(Stack, self).visualize(vis_settings=vis_settings)
 
         def _reset_internal(self) -> None:
             super()._reset_internal()
@@ -183,9 +171,6 @@ def coffee_preparation_class() -> type:
         @property
         def drawer_opening(self) -> float:
             return drawer_opening(Sim(self))
-
-        def reward(self, action=None) -> float:
-            return float(self._check_success())
 
         def tray_centre(self) -> np.ndarray:
             rot = self.sim.data.body_xmat[self.machine_body_id].reshape(3, 3)

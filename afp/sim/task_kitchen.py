@@ -132,22 +132,16 @@ def kitchen_class() -> type:
     from afp.sim.backend import import_robosuite
 
     import_robosuite()
-    from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.objects import BoxObject
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.errors import RandomizationError
     from robosuite.utils.placement_samplers import SequentialCompositeSampler
 
-    from afp.sim.envs import uniform_sampler
+    from afp.sim.envs import robot_on_table, table_top_class, uniform_sampler
 
-    class Kitchen(Stack):
+    class Kitchen(table_top_class()):
         def _load_model(self) -> None:
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             self.stove = stove_object()
             self.pot = pot_object()
             bh, ph = KITCHEN["bread_half"], KITCHEN["plate_half"]
@@ -168,19 +162,13 @@ def kitchen_class() -> type:
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=objects)
 
         def _setup_references(self) -> None:
-            super(Stack, self)._setup_references()
+            super()._setup_references()
             ids = self.sim.model.body_name2id
             self.stove_body_id = ids(self.stove.root_body)
             self.pot_body_id = ids(self.pot.root_body)
             self.bread_body_id = ids(self.bread.root_body)
             self.plate_body_id = ids(self.plate.root_body)
             self.knob_joint = [j for j in self.sim.model.joint_names if j and j.endswith("knob_slide")][0]
-
-        def _setup_observables(self):
-            return super(Stack, self)._setup_observables()
-
-        def visualize(self, vis_settings):
-            super(Stack, self).visualize(vis_settings=vis_settings)
 
         def _reset_internal(self) -> None:
             # Four objects on a crowded table: a sequential draw can leave no room for the last one.
@@ -254,9 +242,6 @@ def kitchen_class() -> type:
             inside = np.all(np.abs(local[:2]) < np.array(ph[:2]) - 0.025)
             resting = abs(local[2] - ph[2] - POT_HALF_HEIGHT) < 0.006
             return bool(inside and resting and rot[2, 2] > 0.97)
-
-        def reward(self, action=None) -> float:
-            return float(self._check_success())
 
         def _check_success(self) -> bool:
             gripper = self.robots[0].gripper["right"]

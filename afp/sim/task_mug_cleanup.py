@@ -33,12 +33,10 @@ def mug_cleanup_class() -> type:
     from afp.sim.backend import import_robosuite
 
     import_robosuite()
-    from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.placement_samplers import SequentialCompositeSampler, UniformRandomSampler
 
-    from afp.sim.envs import uniform_sampler
+    from afp.sim.envs import robot_on_table, table_top_class, uniform_sampler
     from afp.sim.experts import Sim
     from afp.sim.props_drawer_mug import (
         CABINET,
@@ -51,13 +49,9 @@ def mug_cleanup_class() -> type:
         point_in_drawer,
     )
 
-    class MugCleanup(Stack):
+    class MugCleanup(table_top_class()):
         def _load_model(self) -> None:
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             self.mug_variant_index = mug_variant_for_seed(getattr(self, "_afp_seed", 0))
             self.mug_variant = MUG_VARIANTS[self.mug_variant_index]
             self.cabinet = drawer_cabinet_object("cabinet")
@@ -95,16 +89,10 @@ def mug_cleanup_class() -> type:
                 self.hard_reset = before
 
         def _setup_references(self) -> None:
-            super(Stack, self)._setup_references()
+            super()._setup_references()
             self.cabinet_body_id = self.sim.model.body_name2id(self.cabinet.root_body)
             self.mug_body_id = self.sim.model.body_name2id(self.mug.root_body)
             self.drawer_joint = "cabinet_drawer_slide"
-
-        def _setup_observables(self):
-            return super(Stack, self)._setup_observables()
-
-        def visualize(self, vis_settings):
-            super(Stack, self).visualize(vis_settings=vis_settings)
 
         def _reset_internal(self) -> None:
             super()._reset_internal()
@@ -114,9 +102,6 @@ def mug_cleanup_class() -> type:
         @property
         def drawer_opening(self) -> float:
             return drawer_opening(Sim(self))
-
-        def reward(self, action=None) -> float:
-            return float(self._check_success())
 
         def mug_in_drawer(self) -> bool:
             """The mug's centre lies inside the drawer's walls, between its floor and the cabinet's top."""

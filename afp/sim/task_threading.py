@@ -160,20 +160,14 @@ def threading_class() -> type:
     from afp.sim.backend import import_robosuite
 
     import_robosuite()
-    from robosuite.environments.manipulation.stack import Stack
-    from robosuite.models.arenas import TableArena
     from robosuite.models.tasks import ManipulationTask
     from robosuite.utils.placement_samplers import SequentialCompositeSampler
 
-    from afp.sim.envs import uniform_sampler
+    from afp.sim.envs import robot_on_table, table_top_class, uniform_sampler
 
-    class Threading(Stack):
+    class Threading(table_top_class()):
         def _load_model(self) -> None:
-            super(Stack, self)._load_model()
-            xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
-            self.robots[0].robot_model.set_base_xpos(xpos)
-            arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
-            arena.set_origin([0, 0, 0])
+            arena = robot_on_table(self)
             self.needle = needle_object()
             self.tripod = tripod_object()
             if self.placement_initializer is None:
@@ -190,18 +184,9 @@ def threading_class() -> type:
             )
 
         def _setup_references(self) -> None:
-            super(Stack, self)._setup_references()
+            super()._setup_references()
             self.needle_body_id = self.sim.model.body_name2id(self.needle.root_body)
             self.tripod_body_id = self.sim.model.body_name2id(self.tripod.root_body)
-
-        def _setup_observables(self):
-            return super(Stack, self)._setup_observables()
-
-        def visualize(self, vis_settings):
-            super(Stack, self).visualize(vis_settings=vis_settings)
-
-        def reward(self, action=None) -> float:
-            return float(self._check_success())
 
         def _pose(self, body_id: int) -> tuple[np.ndarray, np.ndarray]:
             return np.array(self.sim.data.body_xpos[body_id]), np.array(self.sim.data.body_xmat[body_id]).reshape(3, 3)
