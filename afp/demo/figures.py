@@ -95,8 +95,12 @@ def curves_figure(logs: dict[str, Path], png: Path) -> Path:
 
 
 def rollout_strips(eval_result: dict[str, Any], k: int) -> list[tuple[str, Path]]:
-    """Up to ``k`` rollout strips of one evaluation, failures first when there are both (they teach more)."""
-    rolls = sorted(eval_result["rollouts"], key=lambda r: (r["success"], r["episode"]))
+    """Up to ``k`` rollout strips of one evaluation: the first success and the first failure when there
+    are both (a reader sees what each looks like), then the remaining rollouts in episode order."""
+    rolls = [r for r in eval_result["rollouts"] if r.get("strip")]
+    firsts = [next((r for r in rolls if r["success"] == ok), None) for ok in (True, False)]
+    chosen = [r for r in firsts if r is not None]
+    chosen += [r for r in rolls if r not in chosen]
     out = Path(eval_result["out"])
     return [(f"seed {r['seed']}: {'success' if r['success'] else 'fail'} ({r['steps']} steps)", out / r["strip"])
-            for r in rolls[:k] if r.get("strip")]
+            for r in chosen[:k]]

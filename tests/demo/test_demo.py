@@ -106,3 +106,12 @@ def test_presets_differ_only_in_size_and_hash_differently():
     assert quick.policy.steps < full.policy.steps and quick.data.train_episodes < full.data.train_episodes
     assert quick.policy.lam == full.policy.lam and quick.data.task == full.data.task
     assert full.fingerprint() != quick.fingerprint() == demo_config(quick=True).fingerprint()
+
+
+def test_rollout_strips_show_a_success_and_a_failure_when_there_are_both(tmp_path):
+    from afp.demo.figures import rollout_strips
+
+    rolls = [{"episode": i, "seed": 10 + i, "success": i in (2, 3), "steps": 5, "strip": f"s{i}.png"} for i in range(4)]
+    picked = rollout_strips({"rollouts": rolls, "out": str(tmp_path)}, 3)
+    assert [p.name for _, p in picked] == ["s2.png", "s0.png", "s1.png"]
+    assert picked[0][0].startswith("seed 12: success") and "fail" in picked[1][0]
