@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Mapping
 
 
 def read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -23,29 +23,42 @@ def read_jsonl(path: Path) -> list[dict[str, Any]]:
 
 def plot_curves(rows: Iterable[dict[str, Any]], out_png: Path, title: str = "") -> Path | None:
     """Four panels: action loss, AFP loss, gradient cosine, PCGrad projection rate. Returns the path."""
-    rows = [r for r in rows if "step" in r]
-    if not rows:
+    return plot_runs({"": rows}, out_png, title)
+
+
+PANELS = (
+    ("action_loss", "action loss", "log"),
+    ("afp_loss", "AFP loss", "log"),
+    ("cosine", "cos(g_act, g_afp)", "linear"),
+    ("projection_rate", "PCGrad projection rate (window)", "linear"),
+)
+
+
+def plot_runs(runs: Mapping[str, Iterable[dict[str, Any]]], out_png: Path, title: str = "",
+              colours: Mapping[str, str] | None = None) -> Path | None:
+    """The same four panels with one line per run (labelled when there is more than one run)."""
+    runs = {name: [r for r in rows if "step" in r] for name, rows in runs.items()}
+    if not any(runs.values()):
         return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [
-        ("action_loss", "action loss", "log"),
-        ("afp_loss", "AFP loss", "log"),
-        ("cosine", "cos(g_act, g_afp)", "linear"),
-        ("projection_rate", "PCGrad projection rate (window)", "linear"),
-    ]
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.4))
-    steps = [r["step"] for r in rows]
-    for ax, (key, label, scale) in zip(axes, panels):
-        ys = [r.get(key) for r in rows]
-        pts = [(s, y) for s, y in zip(steps, ys) if isinstance(y, (int, float)) and y == y]
-        if pts:
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], lw=1.5)
-            if scale == "log" and all(p[1] > 0 for p in pts):
+    for ax, (key, label, scale) in zip(axes, PANELS):
+        plotted = []
+        for name, rows in runs.items():
+            pts = [(r["step"], r[key]) for r in rows if isinstance(r.get(key), (int, float)) and r[key] == r[key]]
+            if pts:
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], lw=1.5, label=name or None,
+                        color=(colours or {}).get(name))
+                plotted += pts
+        if plotted:
+            if scale == "log" and all(p[1] > 0 for p in plotted):
                 ax.set_yscale("log")
+            if any(name for name in runs):
+                ax.legend(fontsize=8)
         else:
             ax.text(0.5, 0.5, "not logged", ha="center", va="center", transform=ax.transAxes, color="grey")
         if key == "cosine":

@@ -14,6 +14,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from afp.config import deep_merge
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -94,14 +96,7 @@ QUICK: dict[str, Any] = {
 }
 
 
-def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in extra.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 def demo_config(quick: bool = False, overrides: dict[str, Any] | None = None) -> DemoConfig:
     """The full or quick preset with nested overrides (``{"policy": {"lam": 3}}``) applied on top."""
     data = QUICK if quick else {}
-    return DemoConfig.model_validate(_merge(data, overrides or {}))
+    return DemoConfig.model_validate(deep_merge(data, overrides or {}))

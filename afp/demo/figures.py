@@ -7,7 +7,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from afp.curves import read_jsonl
+from afp.curves import plot_runs, read_jsonl
 from afp.diagnose.overlay import blend, save_grid
 from afp.mask_store import MaskStore
 
@@ -61,37 +61,11 @@ def masks_figure(train_root: Path, predicted: Path | None, cameras: Sequence[str
     return save_grid(rows, labels, cols, png, title=title)
 
 
-def curves_figure(logs: dict[str, Path], png: Path) -> Path:
-    """Both runs on shared axes: action loss, L_AFP (measured only in the direct run), PCGrad cosine, trigger rate."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = {k: read_jsonl(v) for k, v in logs.items()}
-    panels = [("action_loss", "action loss (L1)", "log"), ("afp_loss", "L_AFP (direct: measured, not trained)", "log"),
-              ("cosine", "cos(g_action, g_AFP) (AFP run)", "linear"), ("projection_rate", "PCGrad trigger rate (AFP run)", "linear")]
-    colours = {"direct": "#888888", "afp": "#d0471b"}
-    fig, axes = plt.subplots(1, 4, figsize=(17, 3.4))
-    for ax, (key, title, scale) in zip(axes, panels):
-        for name, rs in rows.items():
-            pts = [(r["step"], r[key]) for r in rs if key in r and r[key] is not None]
-            if pts:
-                x, y = zip(*pts)
-                ax.plot(x, y, label=name, color=colours.get(name), lw=1.4)
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("step", fontsize=8)
-        if scale == "log" and any(ax.get_lines()):
-            ax.set_yscale("log")
-        if key == "cosine":
-            ax.axhline(0, color="k", lw=0.6)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    png.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png, dpi=100)
-    plt.close(fig)
-    return png
+def curves_figure(logs: dict[str, Path], png: Path) -> Path | None:
+    """Both runs on shared axes: action loss, L_AFP, PCGrad cosine and trigger rate (the AFP run only)."""
+    return plot_runs({name: read_jsonl(log) for name, log in logs.items()}, png,
+                     title="direct vs AFP (the direct run's L_AFP is measured each step, never trained on)",
+                     colours={"direct": "#888888", "afp": "#d0471b"})
 
 
 def rollout_strips(eval_result: dict[str, Any], k: int) -> list[tuple[str, Path]]:

@@ -26,6 +26,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from afp.sim.taskspec import PANDA_START_YAW, TaskSpec, base_kwargs
+
 
 # Geometry (metres; half sizes unless named otherwise), in each object's own frame.
 KITCHEN = {
@@ -259,9 +261,7 @@ PLACEMENT_ATTEMPTS = 20
 
 
 def _kitchen_env():
-    from afp.sim.tasks import _base_kwargs
-
-    return kitchen_class(), _base_kwargs()
+    return kitchen_class(), base_kwargs()
 
 
 # -- expert --------------------------------------------------------------------------------------------
@@ -307,16 +307,12 @@ def _handle_point(s) -> np.ndarray:
 def _across_handle(s) -> float:
     """Eef yaw that closes the fingers across the handle bar (of the two, the one nearest the wrist's home)."""
     from afp.sim.experts import nearest_symmetric_yaw
-    from afp.sim.tasks import PANDA_START_YAW
-
     finger = s.body_yaw("pot_root") + np.pi / 2
     return nearest_symmetric_yaw(finger - (s.finger_axis_yaw - s.eef_yaw), PANDA_START_YAW, np.pi)
 
 
 def _kitchen_expert(sim):
     from afp.sim.experts import PhaseMachine, box_grasp_yaw, pick_and_place
-    from afp.sim.tasks import PANDA_START_YAW
-
     env = sim.env
     pot = lambda s: s.body_pos("pot_root")  # noqa: E731
     bread = lambda s: s.body_pos("bread_main")  # noqa: E731
@@ -335,31 +331,18 @@ def _kitchen_expert(sim):
     return PhaseMachine(phases)
 
 
-def _task_spec():
-    from afp.sim.tasks import TaskSpec
-
-    return TaskSpec(
-        name="kitchen_d1",
-        title="Kitchen D1",
-        instruction="turn on the stove, put the pot on it, put the bread in the pot, serve the pot, and turn off the stove",
-        horizon=1100,
-        relevant_prefixes=("stove_", "pot_", "bread_", "serving_"),
-        keepout_bodies=("stove_root", "pot_root", "bread_main", "serving_main"),
-        exclude_distractors=("BreadObject",),  # a second loaf would make "the bread" ambiguous
-        env_factory=_kitchen_env,
-        expert_factory=_kitchen_expert,
-        init_distribution=(
-            f"stove x in {STOVE_RANGE[0]}, y in {STOVE_RANGE[1]} m (fixed yaw, switch off); serving plate, pot and bread "
-            f"each x in {ITEM_RANGE[0]}, y in {ITEM_RANGE[1]} m (non-overlapping), yaw uniform"
-        ),
-    )
-
-
-def __getattr__(name: str):
-    # ``TASK`` is built on first access: afp.sim.tasks imports this module while it registers task
-    # modules, so importing afp.sim.tasks here at import time would be circular in either order.
-    if name == "TASK":
-        spec = _task_spec()
-        globals()["TASK"] = spec
-        return spec
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+TASK = TaskSpec(
+    name="kitchen_d1",
+    title="Kitchen D1",
+    instruction="turn on the stove, put the pot on it, put the bread in the pot, serve the pot, and turn off the stove",
+    horizon=1100,
+    relevant_prefixes=("stove_", "pot_", "bread_", "serving_"),
+    keepout_bodies=("stove_root", "pot_root", "bread_main", "serving_main"),
+    exclude_distractors=("BreadObject",),  # a second loaf would make "the bread" ambiguous
+    env_factory=_kitchen_env,
+    expert_factory=_kitchen_expert,
+    init_distribution=(
+        f"stove x in {STOVE_RANGE[0]}, y in {STOVE_RANGE[1]} m (fixed yaw, switch off); serving plate, pot and bread "
+        f"each x in {ITEM_RANGE[0]}, y in {ITEM_RANGE[1]} m (non-overlapping), yaw uniform"
+    ),
+)

@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from afp.sim.taskspec import PANDA_START_YAW, TaskSpec, base_kwargs
+
 # Geometry (metres, half sizes). Needle: handle + tip along x, total length 2 * (handle_x + tip_x).
 THREADING: dict[str, Any] = {
     "handle_half": (0.035, 0.012, 0.013),
@@ -222,9 +224,7 @@ def threading_class() -> type:
 
 
 def _threading_env():
-    from afp.sim.tasks import _base_kwargs
-
-    return threading_class(), _base_kwargs()
+    return threading_class(), base_kwargs()
 
 
 # -- expert --------------------------------------------------------------------------------------------
@@ -267,8 +267,6 @@ def plan_yaws(
     Returns ``(grasp_eef_yaw, turn, push_dir_yaw)``, all unwrapped (``turn`` may exceed half a circle).
     """  # fmt: skip
     from afp.sim.experts import nearest_symmetric_yaw, wrap
-    from afp.sim.tasks import PANDA_START_YAW
-
     home = PANDA_START_YAW if home is None else home
     best, best_key = None, None
     base = nearest_symmetric_yaw(needle_yaw + np.pi / 2 - finger_offset, current, np.pi)
@@ -393,37 +391,17 @@ def _threading_expert(sim):
     return PhaseMachine(phases)
 
 
-def _make_task():
-    from afp.sim.tasks import TaskSpec
-
-    return TaskSpec(
-        name="threading_d1",
-        title="Threading D1",
-        instruction="pick up the needle and thread it through the ring",
-        horizon=500,
-        relevant_prefixes=("needle_", "tripod_"),
-        keepout_bodies=("needle_root", "tripod_root"),
-        env_factory=_threading_env,
-        expert_factory=_threading_expert,
-        init_distribution=(
-            f"tripod x in [{TRIPOD_X[0]:.2f}, {TRIPOD_X[1]:.2f}], y +-{TRIPOD_Y[1]:.2f} m, yaw uniform; "
-            f"needle x in [{NEEDLE_X[0]:.2f}, {NEEDLE_X[1]:.2f}], y +-{NEEDLE_Y[1]:.2f} m, yaw uniform (non-overlapping)"
-        ),
-    )
-
-
-_TASK = None
-
-
-def __getattr__(name: str):
-    """``TASK``, built on first access (PEP 562).
-
-    ``afp.sim.tasks`` registers this module's ``TASK`` while it is itself being imported, and ``TaskSpec``
-    lives there: building the spec lazily lets either module be imported first without a cycle.
-    """
-    global _TASK
-    if name == "TASK":
-        if _TASK is None:
-            _TASK = _make_task()
-        return _TASK
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+TASK = TaskSpec(
+    name="threading_d1",
+    title="Threading D1",
+    instruction="pick up the needle and thread it through the ring",
+    horizon=500,
+    relevant_prefixes=("needle_", "tripod_"),
+    keepout_bodies=("needle_root", "tripod_root"),
+    env_factory=_threading_env,
+    expert_factory=_threading_expert,
+    init_distribution=(
+        f"tripod x in [{TRIPOD_X[0]:.2f}, {TRIPOD_X[1]:.2f}], y +-{TRIPOD_Y[1]:.2f} m, yaw uniform; "
+        f"needle x in [{NEEDLE_X[0]:.2f}, {NEEDLE_X[1]:.2f}], y +-{NEEDLE_Y[1]:.2f} m, yaw uniform (non-overlapping)"
+    ),
+)

@@ -13,10 +13,9 @@ from importlib import resources
 
 import numpy as np
 
-from afp.sim.taskspec import CONTROL_FREQ, DEFAULT_CAMERAS, TaskSpec, base_kwargs  # noqa: F401 (re-exported)
+from afp.sim.taskspec import CONTROL_FREQ, DEFAULT_CAMERAS, PANDA_START_YAW, TaskSpec, base_kwargs  # noqa: F401 (re-exported)
 
 # -- environments --------------------------------------------------------------------------------------
-_base_kwargs = base_kwargs
 
 
 def _lift_env():
@@ -24,7 +23,7 @@ def _lift_env():
 
     from afp.sim.envs import uniform_sampler
 
-    kw = _base_kwargs()
+    kw = base_kwargs()
     kw["placement_initializer"] = uniform_sampler("ObjectSampler", None, [-0.10, 0.10], [-0.10, 0.10], (0, 0, 0.8))
     return Lift, kw
 
@@ -32,25 +31,25 @@ def _lift_env():
 def _stack_env():
     from robosuite.environments.manipulation.stack import Stack
 
-    return Stack, _base_kwargs()
+    return Stack, base_kwargs()
 
 
 def _stack_three_env():
     from afp.sim.envs import stack_three_class
 
-    return stack_three_class(), _base_kwargs()
+    return stack_three_class(), base_kwargs()
 
 
 def _three_piece_env():
     from afp.sim.envs import three_piece_assembly_class
 
-    return three_piece_assembly_class(), _base_kwargs()
+    return three_piece_assembly_class(), base_kwargs()
 
 
 def _coffee_env():
     from afp.sim.envs import coffee_class
 
-    return coffee_class(), _base_kwargs()
+    return coffee_class(), base_kwargs()
 
 
 def _square_env():
@@ -63,7 +62,7 @@ def _square_env():
     sampler = SequentialCompositeSampler(name="ObjectSampler")
     sampler.append_sampler(uniform_sampler("SquareNutSampler", None, [-0.20, -0.06], [0.05, 0.25], table, z_offset=0.02))
     sampler.append_sampler(uniform_sampler("RoundNutSampler", None, [-0.115, -0.11], [-0.225, -0.11], table, z_offset=0.02))
-    kw = _base_kwargs()
+    kw = base_kwargs()
     kw["placement_initializer"] = sampler
     return NutAssemblySquare, kw
 
@@ -112,7 +111,6 @@ def _stack_three_expert(sim):
     return PhaseMachine(first + second)
 
 
-PANDA_START_YAW = np.pi / 2  # eef yaw of robosuite's Panda at its home pose
 SQUARE_GRASP_YAW_OFFSET = np.pi / 2  # the Panda's fingers close across the nut's handle bar at this yaw
 
 

@@ -9,10 +9,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
+import numpy as np
+
 from afp.sim.masks import ROBOT_PREFIXES
 
 DEFAULT_CAMERAS: tuple[str, ...] = ("agentview", "robot0_eye_in_hand")
 CONTROL_FREQ = 20
+PANDA_START_YAW = np.pi / 2  # eef yaw of robosuite's Panda at its home pose
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sim_views import erode
 
 from afp.sim.episode import make_env
 from afp.sim.masks import ROBOT_PREFIXES, geom_relevance_lut, geoms_with_prefixes, hard_mask, soft_mask
@@ -25,15 +26,6 @@ def ood_scene():
     renderer.close()
     yield task, env, model, frames
     env.close()
-
-
-def _erode(mask: np.ndarray, r: int = 1) -> np.ndarray:
-    """Pixels whose whole (2r+1)^2 neighbourhood is in ``mask`` (object interiors, away from soft edges)."""
-    out = mask.copy()
-    for dy in range(-r, r + 1):
-        for dx in range(-r, r + 1):
-            out &= np.roll(np.roll(mask, dy, 0), dx, 1)
-    return out
 
 
 def test_lut_matches_a_per_pixel_reference(ood_scene):
@@ -58,7 +50,7 @@ def test_relevant_in_distractors_out(ood_scene):
         assert m.dtype == np.float32 and m.shape == (SIZE, SIZE)
         assert 0.0 <= m.min() and m.max() <= 1.0
         for ids, relevant in ((cubes, True), (robot, True), (distractors, False)):
-            inside = _erode(np.isin(f.geom, ids))
+            inside = erode(np.isin(f.geom, ids))
             if not inside.any():
                 continue
             if relevant:
@@ -67,7 +59,7 @@ def test_relevant_in_distractors_out(ood_scene):
                 seen_distractor = True
                 assert m[inside].max() < 0.5, (cam, "distractor pixels marked relevant")
         # background (table, floor, mount) far from anything relevant is exactly 0
-        far = _erode(hard_mask(f.geom, lut) == 0, r=3)
+        far = erode(hard_mask(f.geom, lut) == 0, r=3)
         assert far.any() and m[far].max() == 0.0
     assert seen_distractor, "no distractor interior visible from any camera; pick another seed"
     # the cubes are visible from the agent view and count as relevant

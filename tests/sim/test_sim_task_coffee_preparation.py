@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sim_views import render_view
 
-from afp.sim.tasks import get_task
 from afp.sim.envs import COFFEE
 from afp.sim.episode import make_env, run_expert
 from afp.sim.experts import Sim
-from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, soft_mask
+from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes
 from afp.sim.props_drawer_mug import DRAWER, drawer_opening, point_in_drawer
-from afp.sim.render import SceneRenderer
 from afp.sim.scene import DISTRACTOR_PREFIX
+from afp.sim.tasks import get_task
 
 TASK = "coffee_preparation_d1"
 
@@ -77,18 +77,13 @@ def test_mask_covers_the_task_objects(env):
     task = get_task(TASK)
     env.afp_reset(0, "ood")
     model = env.sim.model._model
-    renderer = SceneRenderer(model, 96, 96)
-    try:
-        frame = renderer.render(env.sim.data._data, "agentview")
-    finally:
-        renderer.close()
-    lut = geom_relevance_lut(model, task.mask_prefixes)
-    mask = soft_mask(frame.geom, lut)
+    geom, mask = render_view(env, task)
     for prefix in ("coffee_machine_", "cabinet_housing", "mug_"):
-        seen = np.isin(frame.geom, geoms_with_prefixes(model, (prefix,)))
+        seen = np.isin(geom, geoms_with_prefixes(model, (prefix,)))
         assert seen.sum() > 4, f"{prefix} not visible in the agent view"
         assert np.median(mask[seen]) > 0.9
     pod = geoms_with_prefixes(model, ("pod_",))
+    lut = geom_relevance_lut(model, task.mask_prefixes)
     assert len(pod) and lut[pod + 1].min() == 1.0  # hidden in the closed drawer at reset, relevant all the same
-    distractors = np.isin(frame.geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,)))
+    distractors = np.isin(geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,)))
     assert distractors.any() and np.median(mask[distractors]) < 0.1

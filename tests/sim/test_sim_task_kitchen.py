@@ -7,13 +7,13 @@ import sys
 
 import numpy as np
 import pytest
+from sim_views import erode, render_view
 
 from afp.sim.episode import make_env, run_expert
-from afp.sim.masks import ROBOT_PREFIXES, geom_relevance_lut, geoms_with_prefixes, soft_mask
-from afp.sim.render import SceneRenderer
+from afp.sim.masks import ROBOT_PREFIXES, geoms_with_prefixes
 from afp.sim.scene import DISTRACTOR_PREFIX
-from afp.sim.tasks import get_task
 from afp.sim.task_kitchen import KITCHEN, POT_HALF_HEIGHT
+from afp.sim.tasks import get_task
 
 SIZE = 64
 
@@ -107,34 +107,19 @@ def test_expert_solves_seed_0_in_id(kitchen):
     assert first["switch_on_push"] < first["switch_off_push"]
 
 
-def _erode(mask: np.ndarray) -> np.ndarray:
-    out = mask.copy()
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            out &= np.roll(np.roll(mask, dy, 0), dx, 1)
-    return out
-
-
 def test_mask_covers_task_objects(kitchen):
     task, env = kitchen
     env.afp_reset(0, "ood")
     model = env.sim.model._model
-    renderer = SceneRenderer(model, SIZE, SIZE)
-    try:
-        frames = {c: renderer.render(env.sim.data._data, c) for c in task.cameras}
-    finally:
-        renderer.close()
-    lut = geom_relevance_lut(model, task.mask_prefixes)
-    view = frames["agentview"]
-    m = soft_mask(view.geom, lut)
+    geom, m = render_view(env, task, size=SIZE)
     for prefix in task.relevant_prefixes:
         ids = geoms_with_prefixes(model, (prefix,))
-        seen = np.isin(view.geom, ids)
+        seen = np.isin(geom, ids)
         assert seen.sum() >= 2, f"{prefix} not visible from the agent view"
         assert m[seen].mean() > 0.7, f"{prefix} pixels not marked relevant"
-    task_px = _erode(np.isin(view.geom, geoms_with_prefixes(model, task.relevant_prefixes)))
+    task_px = erode(np.isin(geom, geoms_with_prefixes(model, task.relevant_prefixes)))
     assert task_px.any() and m[task_px].min() > 0.5
-    robot = _erode(np.isin(view.geom, geoms_with_prefixes(model, ROBOT_PREFIXES)))
+    robot = erode(np.isin(geom, geoms_with_prefixes(model, ROBOT_PREFIXES)))
     assert robot.any() and m[robot].min() > 0.5
-    distractors = _erode(np.isin(view.geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,))))
+    distractors = erode(np.isin(geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,))))
     assert distractors.any() and m[distractors].max() < 0.5

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sim_views import render_view
 
 from afp.sim.episode import make_env, run_expert
-from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, hard_mask
-from afp.sim.render import SceneRenderer
+from afp.sim.masks import geoms_with_prefixes
 from afp.sim.task_lift_cue import CUE_MIN_DISTANCE_OOD, CUE_OFFSET, cue_position
 from afp.sim.tasks import get_task
 
@@ -46,13 +46,10 @@ def test_cue_is_visible_but_not_relevant(env):
     task = get_task("lift_cue")
     env.afp_reset(0, "id")
     model = env.sim.model._model
-    r = SceneRenderer(model, 96, 96)
-    geom = r.render(env.sim.data._data, "agentview").geom
-    r.close()
+    geom, m = render_view(env, task, soft=False)
     cue = np.isin(geom, geoms_with_prefixes(model, ("cue_",)))
     cube = np.isin(geom, geoms_with_prefixes(model, ("cube_",)))
     assert cue.sum() > cube.sum() > 4  # the cue is the bigger, easier target
-    m = hard_mask(geom, geom_relevance_lut(model, task.mask_prefixes))
     assert m[cue].max() == 0.0 and m[cube].min() == 1.0
 
 

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from sim_views import render_view
 
-from afp.sim.tasks import get_task
 from afp.sim.episode import make_env, run_expert
 from afp.sim.experts import Sim
-from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, soft_mask
+from afp.sim.masks import geoms_with_prefixes
 from afp.sim.props_drawer_mug import CABINET, DRAWER, MUG_VARIANTS, drawer_opening, mug_variant_for_seed
-from afp.sim.render import SceneRenderer
 from afp.sim.scene import DISTRACTOR_PREFIX
+from afp.sim.tasks import get_task
 
 TASK = "mug_cleanup_o2"
 
@@ -97,19 +97,13 @@ def test_mask_covers_cabinet_and_mug_not_distractors(env):
     task = get_task(TASK)
     env.afp_reset(0, "ood")
     model = env.sim.model._model
-    renderer = SceneRenderer(model, 96, 96)
-    try:
-        frame = renderer.render(env.sim.data._data, "agentview")
-    finally:
-        renderer.close()
-    lut = geom_relevance_lut(model, task.mask_prefixes)
-    mask = soft_mask(frame.geom, lut)
+    geom, mask = render_view(env, task)
     for prefix in ("cabinet_housing", "cabinet_drawer", "mug_"):
         ids = geoms_with_prefixes(model, (prefix,))
-        seen = np.isin(frame.geom, ids)
+        seen = np.isin(geom, ids)
         assert seen.sum() > 4, f"{prefix} not visible in the agent view"
         assert np.median(mask[seen]) > 0.9
-    distractors = np.isin(frame.geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,)))
+    distractors = np.isin(geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,)))
     assert distractors.any() and np.median(mask[distractors]) < 0.1
     # the drawer's keep-out box is never drawn
-    assert not np.isin(frame.geom, geoms_with_prefixes(model, ("cabinet_sweep",))).any()
+    assert not np.isin(geom, geoms_with_prefixes(model, ("cabinet_sweep",))).any()

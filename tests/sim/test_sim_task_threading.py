@@ -7,21 +7,21 @@ import sys
 
 import numpy as np
 import pytest
+from sim_views import render_view
 
 from afp.sim.episode import make_env, run_expert
 from afp.sim.experts import wrap
-from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, soft_mask
-from afp.sim.render import SceneRenderer
-from afp.sim.tasks import TASKS, get_task
+from afp.sim.masks import geoms_with_prefixes
 from afp.sim.task_threading import (
-    MAX_WRIST_TURN,
     MAX_OFFSET,
+    MAX_WRIST_TURN,
     MIN_DEPTH,
     THREADING,
     needle_local_points,
     plan_yaws,
     ring_local_centre,
 )
+from afp.sim.tasks import TASKS, get_task
 
 SIZE = 64
 
@@ -123,16 +123,11 @@ def test_mask_covers_needle_and_tripod(env):
     task = get_task("threading_d1")
     env.afp_reset(0, "id")
     model = env.sim.model._model
-    renderer = SceneRenderer(model, SIZE, SIZE)
-    try:
-        frame = renderer.render(env.sim.data._data, "agentview")
-    finally:
-        renderer.close()
-    mask = soft_mask(frame.geom, geom_relevance_lut(model, task.mask_prefixes))
+    geom, mask = render_view(env, task, size=SIZE)
     for prefix in task.relevant_prefixes:
         ids = geoms_with_prefixes(model, (prefix,))
-        visible = np.isin(frame.geom, ids)
+        visible = np.isin(geom, ids)
         assert visible.sum() >= 3, f"{prefix} not visible in the agent view"
         assert mask[visible].mean() > 0.7, prefix
-    table = frame.geom == model.geom("table_visual").id
+    table = geom == model.geom("table_visual").id
     assert table.any() and mask[table].mean() < 0.2

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -13,6 +14,21 @@ def drop_mask_features(features: dict[str, Any]) -> None:
     """Mask features are supervision for L_AFP, never policy inputs (and must not be normalised)."""
     for key in [k for k in features if k.startswith(MASK_PREFIX)]:
         del features[key]
+
+
+@dataclass
+class AFPOptions:
+    """The AFP fields of both configs. Put it before the policy's config in the bases (its
+    ``validate_features`` drops the mask features, then defers to the policy's)."""
+
+    afp_lam: float = 0.1  # weight of L_AFP in the returned loss
+    afp_reduction: str = "sum"  # "sum" (paper) or "mean" (reference code)
+    afp_per_layer: bool = False
+    afp_eps: float = 0.01  # samples whose pooled mask sums below eps are left out
+
+    def validate_features(self) -> None:
+        drop_mask_features(self.input_features)
+        super().validate_features()
 
 
 def afp_forward(policy: Any, adapter: Any, parent_forward: Any, batch: dict[str, Any], *args: Any, **kwargs: Any) -> Any:

@@ -7,17 +7,10 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-from lerobot_policy_afp._afp_fields import drop_mask_features
+from lerobot_policy_afp._afp_fields import AFPOptions
 
 
 @PreTrainedConfig.register_subclass("smolvla_afp")
 @dataclass
-class SmolVLAAFPConfig(SmolVLAConfig):
-    afp_lam: float = 0.1  # weight of L_AFP in the returned loss
-    afp_reduction: str = "sum"  # "sum" (paper) or "mean" (reference code)
-    afp_per_layer: bool = False
-    afp_eps: float = 0.01  # samples whose pooled mask sums below eps are left out
-
-    def validate_features(self) -> None:
-        drop_mask_features(self.input_features)
-        super().validate_features()
+class SmolVLAAFPConfig(AFPOptions, SmolVLAConfig):
+    """SmolVLAConfig plus the AFP fields (``afp_lam``, ``afp_reduction``, ``afp_per_layer``, ``afp_eps``)."""
