@@ -7,10 +7,20 @@ Adapters *wrap* a policy (they never subclass it), so this module only defines p
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Literal, Mapping, Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Any, ContextManager, Literal, Mapping, Protocol, Sequence, runtime_checkable
 
 import torch
+from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
+
+if TYPE_CHECKING:
+    from afp.kit.record import AttentionRecord
+
+#: The adapter protocol's version. Version 2 (afp 0.2) added :meth:`PolicyAdapter.attention_capture`, the typed
+#: :class:`AdapterInfo` from ``describe()`` and ``protocol_version`` on adapters. A change is announced by
+#: bumping this number, a "Protocol changes" entry in CONTRIBUTING.md, and defaults in :mod:`afp.kit.base`
+#: that keep adapters written against the previous version working.
+PROTOCOL_VERSION = 2
 
 ResizeMode = Literal["keep_aspect", "stretch", "none"]
 PadPlacement = Literal["left_top", "centre", "none"]
@@ -173,6 +183,36 @@ class AdapterOutput:
     info: dict[str, float] = field(default_factory=dict)
 
 
+class AdapterInfo(BaseModel):
+    """What ``describe()`` returns: the typed card ``afp adapters info`` prints and callers branch on.
+
+    Callers never special-case an adapter by name; they read capabilities here (``checkpoint_format``,
+    ``loader``). Fields that need a built policy (``trained_layers``, ``cameras``...) are ``None`` without one.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    name: str
+    protocol_version: int = PROTOCOL_VERSION
+    policy_class: str = Field(description="the wrapped policy class, e.g. lerobot.policies.act.ACTPolicy")
+    attention: str = Field(description="where attention is read (module, attention kind)")
+    query_rows: str = Field(description="which query rows a-bar averages (action tokens, prefix...)")
+    layers: str = Field(description="which layers are counted, as a rule")
+    image_fit: str = Field("", description="how camera images are resized/padded before patching")
+    checkpoint_format: str = Field(description="format save_policy writes: lerobot | openvla | motus | ...")
+    loader: str | None = Field(None, description="'module:callable' that loads a saved folder")
+    loader_needs_afp: bool = Field(False, description="True when the loader is afp's own code, not the host's")
+    tiny: bool | None = Field(None, description="True when the policy is an offline tiny build")
+    trained_layers: list[int] | None = None
+    cameras: list[str] | None = None
+    tokens_per_camera: dict[str, str] | None = None
+    trainable_parameters: int | None = None
+    extra: dict[str, Any] = Field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.model_dump(mode="json")
+
+
 @runtime_checkable
 class PolicyAdapter(Protocol):
     """What afp needs from a policy family. Implementations live in plugins (entry-point group ``afp``).
@@ -215,13 +255,43 @@ class PolicyAdapter(Protocol):
         """One training forward pass; with ``capture`` the image attention is recorded (context-managed)."""
         ...
 
+    def attention_capture(
+        self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
+    ) -> ContextManager["AttentionRecord"]:
+        """Record a-bar of the policy's forward passes run inside the block (protocol v2).
+
+        ``with adapter.attention_capture(policy, batch) as rec: loss, info = policy.forward(batch)``; then
+        ``rec.attention`` is ``[B, N_img]``. Every hook or patch is gone when the block exits, also on error.
+        ``reference=True`` also keeps a float64 reference from the full probabilities (contract tests).
+        """
+        ...
+
     def save_policy(self, policy: nn.Module, path: str) -> None:
         """Save in the policy's native format, so inference needs no afp."""
         ...
 
-    def describe(self, policy: nn.Module | None = None) -> dict[str, Any]:
-        """Plain description for ``afp adapters info``: token grid, trainable layers, where attention is read."""
+    def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
+        """The typed :class:`AdapterInfo` (a plain dict is accepted from protocol-v1 adapters)."""
         ...
+
+
+def adapter_info(adapter: Any, policy: nn.Module | None = None) -> AdapterInfo:
+    """``adapter.describe(policy)`` as an :class:`AdapterInfo`, also for protocol-v1 adapters that return a dict."""
+    d = adapter.describe(policy)
+    if isinstance(d, AdapterInfo):
+        return d
+    if not isinstance(d, Mapping):
+        raise TypeError(f"{type(adapter).__name__}.describe() must return AdapterInfo, got {type(d).__name__}")
+    known = set(AdapterInfo.model_fields)
+    fields = {k: v for k, v in d.items() if k in known}
+    fields.setdefault("name", getattr(adapter, "name", type(adapter).__name__))
+    fields.setdefault("protocol_version", int(getattr(adapter, "protocol_version", 1)))
+    fields.setdefault("policy_class", str(d.get("policy", "unknown")))
+    for key in ("attention", "query_rows", "layers"):
+        fields.setdefault(key, "not described (protocol v1 adapter)")
+    fields.setdefault("checkpoint_format", "unknown")
+    fields["extra"] = {**{k: v for k, v in d.items() if k not in known}, **dict(fields.get("extra") or {})}
+    return AdapterInfo(**fields)
 
 
 def check_attention(attention: torch.Tensor, grid: TokenGrid, batch_size: int | None = None) -> None:

@@ -11,30 +11,27 @@ from typing import Any, Callable
 from afp.hookspecs import hookimpl
 
 BUILTIN_ADAPTERS: list[dict[str, Any]] = [
-    {"name": "openvla", "factory": "afp_adapters.openvla:OpenVLAAdapter", "extra": "openvla",
+    {"name": "act", "factory": "afp_adapters.act.adapter:ACTAdapter", "extra": "lerobot", "aliases": ("lerobot-act",),
+     "description": "LeRobot ACT: decoder action queries cross-attending to ResNet image tokens (the demo's policy)"},
+    {"name": "openvla", "factory": "afp_adapters.openvla.adapter:OpenVLAAdapter", "extra": "openvla",
      "description": "OpenVLA (HF remote code, trust_remote_code) with PEFT LoRA: action-token rows over 16x16 "
                     "image tokens per camera, read by the attention probe (tiny offline build: no policy.path)"},
-    {"name": "fastwam", "factory": "afp_adapters.fastwam:FastWAMAdapter", "extra": "lerobot",
+    {"name": "fastwam", "factory": "afp_adapters.fastwam.adapter:FastWAMAdapter", "extra": "lerobot",
      "description": "LeRobot FastWAM (Wan2.2 video expert + action expert, MoT): action rows over the first "
                     "latent frame's tokens at MoTLayer._mixed_attention (tiny offline build: policy.tiny=true)"},
-    {"name": "motus", "factory": "afp_adapters.motus:MotusAdapter", "extra": "motus",
+    {"name": "motus", "factory": "afp_adapters.motus.adapter:MotusAdapter", "extra": "motus",
      "description": "Motus MoT (video | action | understanding experts, flash attention): probe of action rows "
                     "over the first latent frame, cameras packed as sub-rectangles (tiny offline build)"},
-    {"name": "smolvla", "factory": "afp_adapters.smolvla:SmolVLAAdapter", "extra": "lerobot",
+    {"name": "smolvla", "factory": "afp_adapters.smolvla.adapter:SmolVLAAdapter", "extra": "lerobot",
      "description": "LeRobot SmolVLA: action-expert attention over each camera's 8x8 image tokens (tiny offline build: policy.tiny=true)"},
-    {"name": "pi05", "factory": "afp_adapters.pi05:PI05Adapter", "extra": "lerobot",
+    {"name": "pi05", "factory": "afp_adapters.pi05.adapter:PI05Adapter", "extra": "lerobot",
      "description": "LeRobot pi0.5: action-token attention over each camera's 16x16 image tokens (tiny offline build: policy.tiny=true)"},
 ]
 
 
 @hookimpl
 def register_adapters(register: Callable[..., Any]) -> None:
-    """Register every first-party adapter whose module ships with this afp."""
-    import importlib.util
-
+    """Register every first-party adapter. They all ship with afp: a missing module is a bug, not a case to skip."""
     for entry in BUILTIN_ADAPTERS:
-        module = entry["factory"].split(":")[0]
-        if importlib.util.find_spec(module) is None:
-            continue
         register(entry["name"], entry["factory"], extra=entry.get("extra"), description=entry.get("description"),
                  aliases=entry.get("aliases", ()))

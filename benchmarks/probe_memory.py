@@ -5,7 +5,7 @@ then one backward runs through everything (capture must keep gradients):
 
 - ``eager``: the layer materialises softmax(q k^T / sqrt(d) + mask) as a [B, H, L, L] tensor (what
   ``attn_implementation="eager"`` + ``output_attentions=True`` does) and a-bar is read from its rows;
-- ``probe``: the layer runs fused SDPA, and a-bar comes from :func:`afp.attention_probe.probe_attention`
+- ``probe``: the layer runs fused SDPA, and a-bar comes from :func:`afp.kit.probe.probe_attention`
   (only [B, H, rows, L]).
 
 A third run, ``none`` (fused attention, no capture), is the baseline both captures add to; the
@@ -38,7 +38,7 @@ def _rss_now_kib() -> int:
 
 def _run(method: str, args: dict, queue: "mp.Queue") -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from afp.attention_probe import causal_row_mask, probe_attention
+    from afp.kit.probe import causal_row_mask, probe_attention
 
     torch.set_num_threads(1)
     torch.manual_seed(0)

@@ -30,11 +30,11 @@ if [ ! -x .venv/bin/python ]; then
 fi
 . .venv/bin/activate
 export PIP_DISABLE_PIP_VERSION_CHECK=1
-stamp=.venv/.afp-setup-$(cat pyproject.toml plugins/afp-adapter-act/pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
+stamp=.venv/.afp-setup-$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
 if [ ! -f "$stamp" ]; then
   echo "[setup] installing afp[all,dev] and the example ACT plugin (first run: a few minutes)"
   python -m pip install -q --upgrade pip
-  python -m pip install -q -e ".[all,dev]" -e plugins/afp-adapter-act
+  python -m pip install -q -e ".[all,dev]"
   # robosuite 1.5.2 pins mink==0.0.5 -> numpy<2, which clashes with lerobot's numpy>=2; robosuite runs on numpy 2.2
   # without mink (only its optional whole-body IK uses it), so install it without dependencies.
   python -m pip install -q --no-deps "robosuite==1.5.2"

@@ -16,7 +16,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 @pytest.fixture(scope="module")
 def adapter():
-    from afp_adapters.fastwam import FastWAMAdapter
+    from afp_adapters.fastwam.adapter import FastWAMAdapter
 
     return FastWAMAdapter()
 

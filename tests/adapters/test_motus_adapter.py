@@ -18,7 +18,7 @@ CAMS3 = ["observation.images.head", "observation.images.left_wrist", "observatio
 
 @pytest.fixture(scope="module")
 def adapter():
-    from afp_adapters.motus import MotusAdapter
+    from afp_adapters.motus.adapter import MotusAdapter
 
     return MotusAdapter()
 
@@ -36,7 +36,7 @@ def _meta3():
 
 
 def test_real_motus_geometry_12x10_with_three_packed_cameras(adapter):
-    from afp_adapters.motus import pack_layout
+    from afp_adapters.motus.adapter import pack_layout
 
     slots = pack_layout(CAMS3, 12, 10)
     assert [(s.top, s.left, s.rows, s.cols) for s in slots] == [(0, 0, 8, 10), (8, 0, 4, 5), (8, 5, 4, 5)]
@@ -61,14 +61,14 @@ def test_real_motus_geometry_12x10_with_three_packed_cameras(adapter):
 
 
 def test_packing_rejects_too_many_cameras():
-    from afp_adapters.motus import pack_layout
+    from afp_adapters.motus.adapter import pack_layout
 
     with pytest.raises(ValueError, match="up to two wrist cameras"):
         pack_layout(["a", "b", "c", "d"], 12, 10)
 
 
 def test_probe_equals_full_softmax_of_the_joint_attention(adapter, policy):
-    from afp_adapters.tiny.motus_tiny import rope_apply
+    from afp_adapters.motus.tiny import rope_apply
 
     batch = adapter.preprocess(policy, raw_batch(adapter, policy, (0, 5)))
     seen = []

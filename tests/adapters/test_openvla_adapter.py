@@ -16,7 +16,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 @pytest.fixture(scope="module")
 def adapter():
-    from afp_adapters.openvla import OpenVLAAdapter
+    from afp_adapters.openvla.adapter import OpenVLAAdapter
 
     return OpenVLAAdapter()
 
@@ -38,7 +38,7 @@ def test_token_grid_two_cameras_256_tokens_each_after_bos(adapter, policy):
 
 
 def test_prompt_labels_and_query_rows(adapter, policy):
-    from afp_adapters.openvla import PROMPT_TEMPLATE, unwrap
+    from afp_adapters.openvla.adapter import PROMPT_TEMPLATE, unwrap
 
     raw = raw_batch(adapter, policy)
     batch = adapter.preprocess(policy, raw)
@@ -66,7 +66,7 @@ def test_prompt_labels_and_query_rows(adapter, policy):
 
 
 def test_action_tokenizer_matches_openvla_binning():
-    from afp_adapters.openvla import ActionTokenizer
+    from afp_adapters.openvla.adapter import ActionTokenizer
 
     t = ActionTokenizer(vocab_size=32000)
     a = torch.tensor([-1.0, -0.999, 0.0, 0.5, 0.999, 1.0, 3.0])
@@ -79,7 +79,7 @@ def test_action_tokenizer_matches_openvla_binning():
 def test_single_camera_forward_equals_the_models_own_forward(adapter):
     """The adapter builds [BOS | patches | prompt] itself (for several cameras); with one camera it must
     give exactly the loss of the model's Prismatic forward."""
-    from afp_adapters.openvla import unwrap
+    from afp_adapters.openvla.adapter import unwrap
 
     pol = adapter.build_policy(toy_meta(), {"cameras": ["observation.images.top"]})
     raw = raw_batch(adapter, pol)
@@ -93,7 +93,7 @@ def test_single_camera_forward_equals_the_models_own_forward(adapter):
 
 
 def test_probe_capture_equals_eager_attention_with_gradients(adapter, policy):
-    from afp_adapters.openvla import unwrap
+    from afp_adapters.openvla.adapter import unwrap
 
     raw = raw_batch(adapter, policy)
     batch = adapter.preprocess(policy, raw)
@@ -132,7 +132,7 @@ def test_probe_capture_equals_eager_attention_with_gradients(adapter, policy):
 
 
 def test_capture_leaves_no_hooks_even_after_an_error(adapter, policy):
-    from afp_adapters.openvla import decoder_layers, unwrap
+    from afp_adapters.openvla.adapter import decoder_layers, unwrap
 
     raw = raw_batch(adapter, policy)
     batch = adapter.preprocess(policy, raw)
@@ -155,7 +155,7 @@ def test_capture_leaves_no_hooks_even_after_an_error(adapter, policy):
 
 def test_gradient_checkpointing_records_each_layer_once(adapter):
     """With HF gradient checkpointing the backward recomputes every layer; only forward calls count."""
-    from afp_adapters.openvla import unwrap
+    from afp_adapters.openvla.adapter import unwrap
 
     pol = adapter.build_policy(toy_meta(), {})
     batch = adapter.preprocess(pol, raw_batch(adapter, pol))
@@ -186,7 +186,7 @@ def test_finetune_cli_losses_fall_and_lora_reloads(adapter, tmp_path):
     from typer.testing import CliRunner
 
     from afp.cli.main import app
-    from afp_adapters.openvla import load_openvla_model
+    from afp_adapters.openvla.adapter import load_openvla_model
 
     out = tmp_path / "run"
     args = ["finetune", "--adapter", "openvla", "--dataset", str(toy_dataset()), "--masks", "feature",

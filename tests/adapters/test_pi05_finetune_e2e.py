@@ -19,7 +19,7 @@ def test_finetune_pi05_with_pcgrad_resumes_and_reloads(tmp_path: Path) -> None:
     assert (out / "checkpoints").exists() and (out / "policy" / "model.safetensors").exists()
     run_finetune("pi05", out, steps=20, resume=True)
     assert_pcgrad_run_learned("pi05", out, steps=20)
-    from afp_adapters.tiny.pi05 import load_tiny_sizes, tiny_pi05
+    from afp_adapters.pi05.tiny import load_tiny_sizes, tiny_pi05
 
     with tiny_pi05(load_tiny_sizes(out / "policy")):  # tiny sizes only; loading is LeRobot's own
         policy, action = lerobot_action(out / "policy")

@@ -10,7 +10,7 @@ import torch
 from vla_fixtures import CAMERAS, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp.grounding import pool_mask_to_grid
-from afp_adapters.pi05 import PI05Adapter
+from afp_adapters.pi05.adapter import PI05Adapter
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

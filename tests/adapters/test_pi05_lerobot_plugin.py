@@ -26,8 +26,8 @@ def test_pi05_afp_forward_is_action_loss_plus_weighted_afp_loss() -> None:
     from torch.utils.data import default_collate
 
     from afp.grounding import afp_loss, pool_mask_to_grid
-    from afp_adapters.pi05 import PI05Adapter
-    from afp_adapters.tiny.pi05 import tiny_pi05, tiny_pi05_overrides
+    from afp_adapters.pi05.adapter import PI05Adapter
+    from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides
 
     meta = toy_meta()
     cfg = make_policy_config("pi05_afp", afp_lam=2.0, **tiny_pi05_overrides())

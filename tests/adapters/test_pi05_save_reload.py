@@ -14,8 +14,8 @@ from transformers.models.gemma import modeling_gemma
 
 from vla_fixtures import toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
 
-from afp_adapters.pi05 import PI05Adapter
-from afp_adapters.tiny.pi05 import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05
+from afp_adapters.pi05.adapter import PI05Adapter
+from afp_adapters.pi05.tiny import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

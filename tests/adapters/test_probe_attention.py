@@ -9,7 +9,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from afp.attention_probe import LayerProbes, causal_row_mask, probe_attention, probe_attention_rows
+from afp.kit.probe import LayerProbes, causal_row_mask, probe_attention, probe_attention_rows
 
 
 def eager_probs(q, k, mask=None):
@@ -209,7 +209,7 @@ def test_probe_inside_a_checkpoint_that_recomputes_without_it():
     saved-tensor count equal between the forward and its hook-free recompute."""
     from torch.utils.checkpoint import checkpoint
 
-    from afp.attention_probe import check_capture_has_grad, outside_checkpoint
+    from afp.kit.probe import check_capture_has_grad, outside_checkpoint
 
     lin = torch.nn.Linear(4, 4)
     rec = LayerProbes()

@@ -10,7 +10,7 @@ import torch
 from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp.grounding import afp_loss, pool_mask_to_grid
-from afp_adapters.smolvla import PATCHED, SmolVLAAdapter, recording_eager_attention
+from afp_adapters.smolvla.adapter import PATCHED, SmolVLAAdapter, recording_eager_attention
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -35,8 +35,8 @@ def test_lerobot_discovers_smolvla_afp_and_its_forward_adds_the_weighted_afp_los
     from torch.utils.data import default_collate
 
     from afp.grounding import afp_loss, pool_mask_to_grid
-    from afp_adapters.smolvla import SmolVLAAdapter
-    from afp_adapters.tiny.smolvlm import tiny_smolvla_overrides
+    from afp_adapters.smolvla.adapter import SmolVLAAdapter
+    from afp_adapters.smolvla.tiny import tiny_smolvla_overrides
 
     _make_discoverable(tmp_path / "site")
     register_third_party_plugins()  # what lerobot-train runs first
@@ -96,7 +96,7 @@ def test_lerobot_train_cli_trains_smolvla_afp_with_the_weighted_loss(tmp_path: P
     import re
     import subprocess
 
-    from afp_adapters.tiny.smolvlm import tiny_smolvla_overrides
+    from afp_adapters.smolvla.tiny import tiny_smolvla_overrides
 
     site = tmp_path / "site"
     info = site / "lerobot_policy_afp-0.1.0.dist-info"

@@ -14,7 +14,7 @@ import torch
 
 from vla_fixtures import ONE_THREAD_ENV, toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
 
-from afp_adapters.smolvla import SmolVLAAdapter
+from afp_adapters.smolvla.adapter import SmolVLAAdapter
 
 RELOAD = textwrap.dedent(
     """

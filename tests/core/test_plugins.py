@@ -54,9 +54,9 @@ def bad_plugins(tmp_path_factory) -> Path:
     return root
 
 
-def test_list_shows_third_party_act_plugin_with_its_distribution():
+def test_list_shows_builtin_act_with_its_distribution():
     rows = {r["name"]: r for r in _list_json()}
-    assert rows["act"]["source"] == "afp-adapter-act"
+    assert rows["act"]["source"] == "built-in"
     assert rows["act"]["status"] == "ok"
     assert rows["act"]["version"] == "0.1.0"
     for r in rows.values():
@@ -71,14 +71,15 @@ def test_broken_plugins_are_listed_as_failed_and_do_not_break_others(bad_plugins
     assert by["afp_broken_register"]["status"] == "failed" and "boom in register" in by["afp_broken_register"]["error"]
     assert "half" not in by  # a plugin that fails half-way registers nothing
     dup = by["afp_dup"]
-    assert dup["status"] == "failed" and "registered twice" in dup["error"] and "afp-adapter-act" in dup["error"]
+    assert dup["status"] == "failed" and "registered twice" in dup["error"] and "built-in" in dup["error"]
     assert by["act"]["status"] == "ok"
 
 
 def test_afp_load_plugins_restricts_third_party(bad_plugins):
     names = {r["name"] for r in _list_json(bad_plugins, env={"AFP_LOAD_PLUGINS": "act"})}
     assert "act" in names and not names & {"afp_broken_import", "afp_dup"}
-    assert "act" not in {r["name"] for r in _list_json(env={"AFP_LOAD_PLUGINS": ""})}
+    # Built-ins always load: the variable only restricts third-party plugins.
+    assert "act" in {r["name"] for r in _list_json(env={"AFP_LOAD_PLUGINS": ""})}
 
 
 def test_listing_does_not_import_heavy_libraries():

@@ -6,7 +6,7 @@ from typing import Any
 
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-from afp_adapters.pi05 import PI05Adapter
+from afp_adapters.pi05.adapter import PI05Adapter
 from lerobot_policy_afp._afp_fields import afp_forward
 from lerobot_policy_afp.configuration_pi05_afp import PI05AFPConfig
 

@@ -6,7 +6,7 @@ from typing import Any
 
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-from afp_adapters.smolvla import SmolVLAAdapter
+from afp_adapters.smolvla.adapter import SmolVLAAdapter
 from lerobot_policy_afp._afp_fields import afp_forward
 from lerobot_policy_afp.configuration_smolvla_afp import SmolVLAAFPConfig
 

@@ -9,9 +9,9 @@ import afp
 from afp.protocol import PolicyAdapter
 
 
-def test_registered_through_the_entry_point_as_third_party():
+def test_registered_as_builtin():
     spec = afp.plugins.get_spec("act")
-    assert spec.source == "afp-adapter-act" and spec.status == "ok"
+    assert spec.source == "built-in" and spec.status == "ok"
     assert isinstance(afp.get_adapter("act"), PolicyAdapter)
 
 
@@ -59,9 +59,10 @@ def test_action_loss_identical_with_and_without_capture(act_setup):
 
 def test_hooks_are_removed_even_on_error(act_setup):
     adapter, policy, raw, _ = act_setup
+    batch = adapter.preprocess(policy, raw)
     mods = [layer.multihead_attn for layer in policy.model.decoder.layers]
     with pytest.raises(RuntimeError, match="inside capture"):
-        with adapter.capture(policy):
+        with adapter.attention_capture(policy, batch):
             assert all(len(m._forward_pre_hooks) == 1 for m in mods)
             raise RuntimeError("inside capture")
     assert all(len(m._forward_pre_hooks) == 0 for m in mods)

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from afp_adapters.tiny.tokenizer import spec_hash, tiny_cache_dir, write_tiny_tokenizer
+from afp.kit.tiny_tokenizer import spec_hash, tiny_cache_dir, write_tiny_tokenizer
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterator
 
-from afp_adapters.tiny.tokenizer import spec_hash, tiny_cache_dir, write_tiny_tokenizer
+from afp.kit.tiny_tokenizer import spec_hash, tiny_cache_dir, write_tiny_tokenizer
 
 SIZES_FILE = "afp_tiny_pi05.json"
 _lock = threading.RLock()

@@ -33,10 +33,10 @@ from typing import Any, ContextManager, Iterator, Mapping
 import torch
 from torch import nn
 
-from afp.attention_probe import LayerProbes
+from afp.kit.probe import LayerProbes
 from afp.protocol import ImageFit, TokenGrid, ViewGrid
-from afp_adapters._capture import check_key_length, reduce_action_rows, requires_grad_any, view_column_slices
-from afp_adapters._lerobot_vla import LeRobotVLAAdapter
+from afp.kit.reduce import check_key_length, reduce_action_rows, requires_grad_any, view_column_slices
+from afp.kit.lerobot_vla import LeRobotVLAAdapter
 
 
 def _pwe(policy: nn.Module) -> nn.Module:
@@ -92,7 +92,7 @@ def capture_pi05_attention(
 class PI05Adapter(LeRobotVLAAdapter):
     """AFP adapter for ``lerobot.policies.pi05.PI05Policy``.
 
-    ``build_policy(meta, {"tiny": True, ...})`` builds an offline tiny pi0.5 (see :mod:`afp_adapters.tiny.pi05`);
+    ``build_policy(meta, {"tiny": True, ...})`` builds an offline tiny pi0.5 (see :mod:`afp_adapters.pi05.tiny`);
     ``{"tiny": {"depth": 3}}`` changes its sizes; other keys are ``PI05Config`` fields.
     ``load_policy(<pi0.5 checkpoint>, meta)`` is the real path (``lerobot/pi05_base`` and friends).
     """
@@ -104,7 +104,7 @@ class PI05Adapter(LeRobotVLAAdapter):
         tiny = overrides.pop("tiny", None)
         if not tiny:
             return overrides, contextlib.nullcontext()
-        from afp_adapters.tiny.pi05 import tiny_pi05, tiny_pi05_overrides, tiny_spec_from
+        from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides, tiny_spec_from
 
         spec = tiny_spec_from(tiny)
         self._pending_spec = spec
@@ -117,7 +117,7 @@ class PI05Adapter(LeRobotVLAAdapter):
             self._pending_spec = None
 
     def _load_context(self, path: str) -> ContextManager[Any]:
-        from afp_adapters.tiny.pi05 import load_tiny_sizes, tiny_pi05
+        from afp_adapters.pi05.tiny import load_tiny_sizes, tiny_pi05
 
         spec = load_tiny_sizes(path) if _is_dir(path) else None
         self._pending_spec = spec
@@ -138,7 +138,7 @@ class PI05Adapter(LeRobotVLAAdapter):
         super().save_policy(policy, path)
         spec = getattr(policy, "_afp_tiny_spec", None)
         if spec is not None:
-            from afp_adapters.tiny.pi05 import save_tiny_sizes
+            from afp_adapters.pi05.tiny import save_tiny_sizes
 
             save_tiny_sizes(path, spec)
 

@@ -37,10 +37,10 @@ from typing import Any, ContextManager, Iterator, Mapping
 import torch
 from torch import nn
 
-from afp.attention_probe import LayerProbes
+from afp.kit.probe import LayerProbes
 from afp.protocol import ImageFit, TokenGrid, ViewGrid
-from afp_adapters._capture import check_key_length, reduce_action_rows, requires_grad_any, view_column_slices
-from afp_adapters._lerobot_vla import LeRobotVLAAdapter
+from afp.kit.reduce import check_key_length, reduce_action_rows, requires_grad_any, view_column_slices
+from afp.kit.lerobot_vla import LeRobotVLAAdapter
 
 PATCHED = ("forward_attn_layer", "forward_cross_attn_layer", "get_attention_interface")
 _ALL = slice(None)
@@ -177,7 +177,7 @@ class SmolVLAAdapter(LeRobotVLAAdapter):
     """AFP adapter for ``lerobot.policies.smolvla.SmolVLAPolicy``.
 
     ``build_policy(meta, {"tiny": True, ...})`` builds an offline tiny SmolVLA (see
-    :mod:`afp_adapters.tiny.smolvlm`); ``{"tiny": {"text_layers": 2, ...}}`` changes its sizes; any other key
+    :mod:`afp_adapters.smolvla.tiny`); ``{"tiny": {"text_layers": 2, ...}}`` changes its sizes; any other key
     is a ``SmolVLAConfig`` field. ``load_policy("lerobot/smolvla_base", meta)`` is the real path.
     """
 
@@ -187,7 +187,7 @@ class SmolVLAAdapter(LeRobotVLAAdapter):
     def _build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any]]:
         tiny = overrides.pop("tiny", None)
         if tiny:
-            from afp_adapters.tiny.smolvlm import TinySmolVLMSpec, tiny_smolvla_overrides
+            from afp_adapters.smolvla.tiny import TinySmolVLMSpec, tiny_smolvla_overrides
 
             if tiny is True:
                 spec = TinySmolVLMSpec()

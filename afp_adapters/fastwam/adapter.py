@@ -4,7 +4,7 @@ FastWAM runs, in every layer, one joint attention over ``[video tokens | action 
 ``MoTLayer._mixed_attention(q_cat, k_cat, v_cat, attention_mask)`` (SDPA with a boolean MoT mask:
 action rows see the first latent frame and all action tokens). SDPA returns no weights, so during
 capture each layer's ``_mixed_attention`` is shadowed by an *instance* attribute that reads the action
-rows with :func:`afp.attention_probe.probe_attention` from the same q and k (already rotated) and mask,
+rows with :func:`afp.kit.probe.probe_attention` from the same q and k (already rotated) and mask,
 then calls the original; leaving the context deletes the attribute, so the class is never patched.
 
 Token layout (read in ``FastWAM._run_training_mot``): the video tokens of latent frame 0 (the clean
@@ -15,7 +15,7 @@ concatenated along the width in sorted key order, so each camera is a sub-rectan
 layer (all layers are trainable; with ``freeze_video_expert`` the action blocks still are).
 
 ``build_policy`` with ``{"tiny": true}`` builds a small FastWAM offline (see
-:mod:`afp_adapters.tiny.fastwam_tiny`); otherwise it is LeRobot's own constructor, which downloads the
+:mod:`afp_adapters.fastwam.tiny`); otherwise it is LeRobot's own constructor, which downloads the
 Wan2.2 VAE and UMT5 text encoder (the path users take; fine-tuning usually starts from ``load_policy``).
 """
 
@@ -30,9 +30,9 @@ from typing import Any, Callable, Iterator, Mapping
 import torch
 from torch import nn
 
-from afp.attention_probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
+from afp.kit.probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
 from afp.extras import require_package
-from afp.lerobot_support import is_mask_key, make_config
+from afp.kit.lerobot import is_mask_key, make_config
 from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
 
 TINY_MARKER = "afp_fastwam_tiny.json"
@@ -54,7 +54,7 @@ class FastWAMAdapter:
         overrides = dict(overrides or {})
         tiny = bool(overrides.pop("tiny", False))
         if tiny:
-            from afp_adapters.tiny.fastwam_tiny import tiny_policy_class, tiny_policy_overrides
+            from afp_adapters.fastwam.tiny import tiny_policy_class, tiny_policy_overrides
 
             action_dim, proprio_dim = self._dims(dataset_meta)
             overrides = {**tiny_policy_overrides(action_dim, proprio_dim), **overrides}
@@ -95,7 +95,7 @@ class FastWAMAdapter:
         if (p / TINY_MARKER).is_file():
             from lerobot.configs.policies import PreTrainedConfig
 
-            from afp_adapters.tiny.fastwam_tiny import load_frozen_parts, tiny_policy_class
+            from afp_adapters.fastwam.tiny import load_frozen_parts, tiny_policy_class
 
             cfg = PreTrainedConfig.from_pretrained(str(p))
             policy = tiny_policy_class().from_pretrained(str(p), config=cfg)
@@ -223,7 +223,7 @@ class FastWAMAdapter:
         pre.save_pretrained(out)
         post.save_pretrained(out)
         if getattr(policy, "_afp_tiny", False):
-            from afp_adapters.tiny.fastwam_tiny import save_frozen_parts
+            from afp_adapters.fastwam.tiny import save_frozen_parts
 
             save_frozen_parts(policy, out)
             (out / TINY_MARKER).write_text(json.dumps({"tiny": True, "note": "VAE/text encoder are random tiny ones"}))

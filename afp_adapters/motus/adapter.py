@@ -10,7 +10,7 @@ modalities and runs flash attention, which returns no weights.
 How a-bar is read: during :meth:`MotusAdapter.capture` each layer's ``self_attn`` carries three forward
 hooks — a pre-hook keeping the action/understanding q/k and the RoPE inputs, a hook on ``self_attn.norm_k``
 keeping the video keys, and a post-hook that rotates those keys with the host module's own ``rope_apply``
-and calls :func:`afp.attention_probe.probe_attention` for the action rows over all keys (the full
+and calls :func:`afp.kit.probe.probe_attention` for the action rows over all keys (the full
 softmax normaliser), keeping the first latent frame's columns. Hooks are removed on exit; nothing is
 patched. Query rows are the action tokens of the segment (``query_rows="actions"``, default) or the whole
 segment with state and registers (``"segment"``).
@@ -26,7 +26,7 @@ its recipe is AdamW 5e-5, weight decay 0.01, gradient clip 0.5 (the trainer owns
 
 Motus is not a package: with a clone of thu-ml/Motus on ``sys.path`` (or ``policy.motus_root``) the
 adapter hooks its modules by the same attribute names; Motus itself needs CUDA and flash-attn. Tests and
-demos use :mod:`afp_adapters.tiny.motus_tiny` (``build_policy``).
+demos use :mod:`afp_adapters.motus.tiny` (``build_policy``).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from afp.attention_probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
+from afp.kit.probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
 from afp.extras import require_package
 from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
 
@@ -146,7 +146,7 @@ class MotusAdapter:
     # -- construction ---------------------------------------------------------------------------
     def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
         require_package("transformers", "motus")
-        from afp_adapters.tiny.motus_tiny import TinyMotus, TinyMotusConfig
+        from afp_adapters.motus.tiny import TinyMotus, TinyMotusConfig
 
         overrides = dict(overrides or {})
         overrides.pop("tiny", None)
@@ -186,7 +186,7 @@ class MotusAdapter:
     def _attach(self, policy: nn.Module, settings: MotusSettings, *, tiny: bool) -> None:
         tokenizer = None
         if tiny:
-            from afp_adapters.tiny.openvla_tiny import make_tiny_tokenizer
+            from afp_adapters.openvla.tiny import make_tiny_tokenizer
 
             tokenizer = make_tiny_tokenizer()
         object.__setattr__(policy, self.state_attr, {"settings": settings, "tokenizer": tokenizer, "tiny": tiny})
@@ -203,7 +203,7 @@ class MotusAdapter:
         if (p / TINY_MARKER).is_file():
             from safetensors.torch import load_file
 
-            from afp_adapters.tiny.motus_tiny import TinyMotus, TinyMotusConfig
+            from afp_adapters.motus.tiny import TinyMotus, TinyMotusConfig
 
             meta = json.loads((p / TINY_MARKER).read_text())
             policy = TinyMotus(TinyMotusConfig(**meta["config"]))

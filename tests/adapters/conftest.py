@@ -10,7 +10,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 @pytest.fixture(scope="session")
 def act_setup(tmp_path_factory):
-    """A tiny ACT built through the registry on afp's built-in two-camera dataset, and one batch."""
+    """A tiny ACT (first-party since the adapter house) built through the registry on afp's built-in two-camera dataset, and one batch."""
     from torch.utils.data import default_collate
 
     import afp

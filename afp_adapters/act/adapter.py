@@ -3,9 +3,9 @@
 ACT (lerobot 0.6.1) builds an encoder sequence ``[latent, state?, env_state?, cam_0 tokens, cam_1 tokens, ...]``
 where each camera contributes its ResNet feature map in raster order. Every decoder layer's
 ``multihead_attn`` (an ``nn.MultiheadAttention``) lets the ``chunk_size`` action queries attend to that
-memory. We record, with forward hooks that the context manager always removes, the query and key inputs
-of each decoder cross-attention, and recompute the softmax probabilities from the module's own
-projection weights. Why not use the weights the module returns: in training mode those are taken *after*
+memory. A forward pre-hook on each decoder cross-attention (removed when the capture exits, also on error)
+recomputes the softmax probabilities from the call's query and key inputs and the module's own projection
+weights, and hands them to the kit's :class:`~afp.kit.AttentionRecord`. Why not use the weights the module returns: in training mode those are taken *after*
 attention dropout (and rescaled), so they are not probabilities; recomputing gives the pre-dropout
 distribution with gradients, at the cost of one small ``chunk x L`` matmul per layer. In eval mode the two
 agree exactly (a test checks this).
@@ -13,19 +13,28 @@ agree exactly (a test checks this).
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, ContextManager, Mapping
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from afp.extras import require_package
-from afp.lerobot_support import LeRobotPolicyIO
-from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, named_trainable
+from afp.kit import (
+    AdapterBase,
+    AdapterInfo,
+    AttentionRecord,
+    ImageFit,
+    TokenGrid,
+    ViewGrid,
+    forward_pre_hooks,
+    named_trainable,
+    recording,
+    require_package,
+)
+from afp.kit.lerobot import LeRobotPolicyIO
 
 log = logging.getLogger(__name__)
 
@@ -65,7 +74,7 @@ def _feature_size(n: int, dilated: bool) -> int:
     return n
 
 
-class ACTAdapter:
+class ACTAdapter(AdapterBase):
     """PolicyAdapter for ``lerobot.policies.act.ACTPolicy`` (wraps it; does not subclass)."""
 
     name = "act"
@@ -117,24 +126,24 @@ class ACTAdapter:
         return self.io.preprocess(policy, batch)
 
     # -- attention ------------------------------------------------------------------------------------
-    @contextlib.contextmanager
-    def capture(self, policy: nn.Module) -> Iterator[list[tuple[nn.MultiheadAttention, torch.Tensor, torch.Tensor]]]:
-        """Record (module, query, key) of every decoder cross-attention call; hooks removed on exit."""
-        records: list[tuple[nn.MultiheadAttention, torch.Tensor, torch.Tensor]] = []
-        handles = []
+    def attention_capture(
+        self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
+    ) -> ContextManager[AttentionRecord]:
+        """Record every decoder cross-attention call's action-query rows over the image tokens."""
+        grid = self.token_grid(policy, batch)
+        modules = self._decoder_cross_attn(policy)
+        layer_of = {id(m): i for i, m in enumerate(modules)}
 
-        def hook(module: nn.MultiheadAttention, args: tuple, kwargs: dict) -> None:
-            query = kwargs.get("query", args[0] if args else None)
-            key = kwargs.get("key", args[1] if len(args) > 1 else None)
-            records.append((module, query, key))
+        def install(rec: AttentionRecord) -> ContextManager[None]:
+            def hook(module: nn.MultiheadAttention, args: tuple, kwargs: dict) -> None:
+                query = kwargs.get("query", args[0] if args else None)
+                key = kwargs.get("key", args[1] if len(args) > 1 else None)
+                i = layer_of[id(module)]
+                rec.add_probs(self.attention_probs(module, query, key), slice(None), i, where=f"ACT decoder layer {i}")
 
-        try:
-            for m in self._decoder_cross_attn(policy):
-                handles.append(m.register_forward_pre_hook(hook, with_kwargs=True))
-            yield records
-        finally:
-            for h in handles:
-                h.remove()
+            return forward_pre_hooks(modules, hook)
+
+        return recording(grid, reference, install)
 
     @staticmethod
     def attention_probs(module: nn.MultiheadAttention, query: torch.Tensor, key: torch.Tensor) -> torch.Tensor:
@@ -149,36 +158,36 @@ class ACTAdapter:
         k = k.reshape(k.shape[0], k.shape[1], h, hd).permute(1, 2, 0, 3)
         return torch.softmax((q @ k.transpose(-1, -2)) / math.sqrt(hd), dim=-1)
 
-    def forward(self, policy: nn.Module, batch: Mapping[str, Any], *, capture: bool = True) -> AdapterOutput:
-        grid = self.token_grid(policy, batch)
-        if not capture:
-            loss, info = policy.forward(dict(batch))
-            return AdapterOutput(loss, None, grid, info=_floats(info))
-        cols = grid.key_indices()
-        with self.capture(policy) as records:
-            loss, info = policy.forward(dict(batch))
-        if not records:
-            raise RuntimeError("ACT capture recorded no decoder cross-attention calls")
-        per_layer = []
-        for module, query, key in records:
-            probs = self.attention_probs(module, query, key)  # [B, h, chunk, L]
-            per_layer.append(probs[..., cols.to(probs.device)].mean(dim=(1, 2)))  # [B, N_img]
-        layers = torch.stack(per_layer)
-        return AdapterOutput(loss, layers.mean(0), grid, layer_attention=layers, info=_floats(info))
+    def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
+        info: dict[str, Any] = {}
+        if policy is not None:
+            info = {
+                "trained_layers": list(range(len(self._decoder_cross_attn(policy)))),
+                "cameras": self.camera_keys(policy),
+                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
+                "tiny": False,
+            }
+        return AdapterInfo(
+            name=self.name,
+            policy_class="lerobot.policies.act.modeling_act.ACTPolicy",
+            attention="decoder layers' multihead_attn (cross-attention) over the encoder memory; softmax "
+                      "recomputed pre-dropout from the layer's in_proj weights",
+            query_rows="the chunk_size action queries",
+            layers="every decoder layer (mean over decoder layers, heads and action queries)",
+            image_fit="none: images enter unresized; per camera the ResNet final feature map, "
+                      "ceil(H/32) x ceil(W/32) (ceil(H/16) with replace_final_stride_with_dilation), raster order, "
+                      "after the latent, state and env-state tokens",
+            checkpoint_format="lerobot",
+            loader="lerobot.policies.act.modeling_act:ACTPolicy.from_pretrained",
+            loader_needs_afp=False,
+            extra={"cpu_defaults": CPU_DEFAULTS},
+            **info,
+        )
 
-    def describe(self, policy: nn.Module | None = None) -> dict[str, Any]:
-        return {
-            "policy": "lerobot.policies.act.ACTPolicy (lerobot 0.6.1)",
-            "token_grid": "per camera: ResNet final feature map, rows x cols = ceil(H/32) x ceil(W/32) "
-                          "(ceil(H/16) with replace_final_stride_with_dilation), raster order; offset after the "
-                          "latent, state and env-state tokens; images enter unresized (fit: none)",
-            "trainable": "all parameters that require grad (full fine-tuning; FrozenBatchNorm in the backbone)",
-            "attention": "decoder layers' multihead_attn (cross-attention): chunk_size action queries over the "
-                         "encoder memory; softmax recomputed pre-dropout from the layer's in_proj weights; mean "
-                         "over decoder layers, heads and action queries",
-            "cpu_defaults": CPU_DEFAULTS,
-        }
+    def tiny_case(self, workdir: Any) -> Any:
+        """ACT has no separate tiny build: a small config of the real class is its CPU size already."""
+        from afp.kit import toy_case
 
+        return toy_case(self, workdir, {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1,
+                                        "n_decoder_layers": 2, "chunk_size": 4, "n_action_steps": 4})
 
-def _floats(info: Mapping[str, Any]) -> dict[str, float]:
-    return {k: float(v) for k, v in (info or {}).items() if isinstance(v, (int, float))}

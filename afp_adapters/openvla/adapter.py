@@ -8,7 +8,7 @@ OpenVLA is not a PyPI package and not in transformers; users load the HF checkpo
 (transformers 5.x removed ``AutoModelForVision2Seq``; :func:`load_openvla_model` then resolves the same
 class from the checkpoint's ``auto_map``.) The adapter touches the model only through its attribute
 structure — ``vision_backbone``, ``projector``, ``language_model``, ``config`` — so it runs unchanged on
-the 7B checkpoint and on the tiny test model in :mod:`afp_adapters.tiny.openvla_tiny`.
+the 7B checkpoint and on the tiny test model in :mod:`afp_adapters.openvla.tiny`.
 
 What the adapter does, following OpenVLA's fine-tuning recipe:
 
@@ -26,7 +26,7 @@ What the adapter does, following OpenVLA's fine-tuning recipe:
   before each action token: the causal prefix cannot see later patches, so prompt rows would be wrong),
   over the image keys, averaged over heads, those rows and the language-model layers carrying LoRA.
   q and k are taken from each Llama attention's ``q_proj``/``k_proj`` outputs with forward hooks, rotated
-  with the layer's own rotary embedding, and fed to :func:`afp.attention_probe.probe_attention`; the hooks
+  with the layer's own rotary embedding, and fed to :func:`afp.kit.probe.probe_attention`; the hooks
   live only inside :meth:`OpenVLAAdapter.capture` and the model's SDPA path is untouched.
 """
 
@@ -44,7 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from afp.attention_probe import (
+from afp.kit.probe import (
     LayerProbes,
     causal_row_mask,
     check_capture_has_grad,
@@ -226,7 +226,7 @@ class OpenVLAAdapter:
     overrides name a checkpoint (``{"path": ...}``); ``load_policy`` is how real fine-tuning starts.
     Overrides: ``path``, ``cameras`` (dataset keys, default: all the dataset's cameras), ``chunk_size``
     (actions per sample, default 1 as OpenVLA), ``lora_r``/``lora_alpha``/``lora_dropout``, ``dtype``,
-    and for the tiny build any :class:`~afp_adapters.tiny.openvla_tiny.TinyOpenVLAConfig` field.
+    and for the tiny build any :class:`~afp_adapters.openvla.tiny.TinyOpenVLAConfig` field.
     """
 
     name = "openvla"
@@ -238,7 +238,7 @@ class OpenVLAAdapter:
         if overrides.get("path"):
             return self.load_policy(str(overrides.pop("path")), dataset_meta, **overrides)
         require_package("timm", "openvla")
-        from afp_adapters.tiny.openvla_tiny import build_tiny_openvla
+        from afp_adapters.openvla.tiny import build_tiny_openvla
 
         settings_keys = {"cameras", "chunk_size", "lora_r", "lora_alpha", "lora_dropout", "dtype", "seed"}
         tiny_kwargs = {k: v for k, v in overrides.items() if k not in settings_keys}
@@ -580,7 +580,7 @@ class OpenVLAAdapter:
             model = unwrap(policy)
             save_base = getattr(sys.modules.get(type(model).__module__), "save_tiny_openvla", None)
             if save_base is None:
-                from afp_adapters.tiny.openvla_tiny import save_tiny_openvla as save_base
+                from afp_adapters.openvla.tiny import save_tiny_openvla as save_base
             save_base(base_model_copy(policy), state["tokenizer"], out / "base")
             record.base_path = "base"
         meta = {"format": 1, "adapter": self.name, "prompt_template": PROMPT_TEMPLATE,

@@ -2,7 +2,7 @@
 
 Each subclass says how to find its token grid and how to capture its attention; everything the user
 keeps (the policy's own config, processors, normalisation, tokenisation and native save format) goes
-through :class:`afp.lerobot_support.LeRobotPolicyIO`.
+through :class:`afp.kit.lerobot.LeRobotPolicyIO`.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any, ContextManager, Mapping
 import torch
 from torch import nn
 
-from afp.attention_probe import LayerProbes
-from afp.lerobot_support import LeRobotPolicyIO, is_mask_key
+from afp.kit.probe import LayerProbes
+from afp.kit.lerobot import LeRobotPolicyIO, is_mask_key
 from afp.protocol import AdapterOutput, TokenGrid, check_attention
 
 EMPTY_CAMERA_MARK = ".empty_camera_"

@@ -1,0 +1,52 @@
+"""The public adapter kit: everything an afp adapter needs, first-party or third-party alike.
+
+An adapter imports from here and from :mod:`afp.protocol`, nothing else of afp (a test walks the imports).
+
+- protocol types: :class:`TokenGrid`, :class:`ViewGrid`, :class:`ImageFit`, :class:`AdapterInfo`,
+  :class:`AdapterOutput`, :data:`PROTOCOL_VERSION`;
+- :class:`AdapterBase` (``forward`` = the policy's own loss inside ``attention_capture``) and :func:`recording`;
+- :class:`AttentionRecord`: the one reduction of recorded attention to a-bar, with a float64 reference mode;
+- the attention probe for fused kernels (:func:`probe_attention`, :func:`causal_row_mask`,
+  :func:`outside_checkpoint`, :func:`in_backward`) and the gradient-path check :func:`check_capture_has_grad`;
+- hooks and instance patches that never outlive their block (:func:`forward_pre_hooks`, :func:`forward_hooks`,
+  :func:`patched_attributes`); per-policy state (:class:`PolicyStates`) and :func:`unwrap_policy`;
+- :func:`named_trainable`, :func:`require_package` (optional dependencies with an install hint);
+- tiny builds: :class:`TinyCase`, :func:`toy_case`; LeRobot policy I/O lives in :mod:`afp.kit.lerobot`.
+"""
+
+from __future__ import annotations
+
+from afp.extras import MissingExtraError, require_package
+from afp.kit.base import AdapterBase, batch_size_of, plain_info, recording
+from afp.kit.hooks import forward_hooks, forward_pre_hooks, patched_attributes
+from afp.kit.probe import (
+    causal_row_mask,
+    check_capture_has_grad,
+    in_backward,
+    outside_checkpoint,
+    probe_attention,
+    probe_attention_rows,
+)
+from afp.kit.record import AttentionRecord
+from afp.kit.reduce import check_key_length, reduce_action_rows, requires_grad_any, view_column_slices
+from afp.kit.state import PolicyStates, unwrap_policy
+from afp.kit.toy import TinyCase, toy_batch, toy_case, toy_dataset
+from afp.protocol import (
+    PROTOCOL_VERSION,
+    AdapterInfo,
+    AdapterOutput,
+    ImageFit,
+    TokenGrid,
+    ViewGrid,
+    check_attention,
+    named_trainable,
+)
+
+__all__ = [
+    "PROTOCOL_VERSION", "AdapterBase", "AdapterInfo", "AdapterOutput", "AttentionRecord", "ImageFit",
+    "MissingExtraError", "PolicyStates", "TinyCase", "TokenGrid", "ViewGrid", "batch_size_of", "causal_row_mask",
+    "check_attention", "check_capture_has_grad", "check_key_length", "forward_hooks", "forward_pre_hooks",
+    "in_backward", "named_trainable", "outside_checkpoint", "patched_attributes", "plain_info", "probe_attention",
+    "probe_attention_rows", "recording", "reduce_action_rows", "require_package", "requires_grad_any", "toy_batch",
+    "toy_case", "toy_dataset", "unwrap_policy", "view_column_slices",
+]

@@ -1,0 +1,1 @@
+"""fastwam adapter: adapter.py (the PolicyAdapter), tiny.py (the offline tiny build)."""
