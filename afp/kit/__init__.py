@@ -50,3 +50,7 @@ __all__ = [
     "probe_attention_rows", "recording", "reduce_action_rows", "require_package", "requires_grad_any", "toy_batch",
     "toy_case", "toy_dataset", "unwrap_policy", "view_column_slices",
 ]
+
+from afp.errors import AfpError, UserError  # noqa: E402  (the one error root, re-exported for adapters)
+
+__all__ += ["AfpError", "UserError"]
