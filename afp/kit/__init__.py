@@ -26,6 +26,7 @@ from afp.kit.probe import (
     outside_checkpoint,
     probe_attention,
     probe_attention_rows,
+    sdpa_probe_attention,
 )
 from afp.kit.record import AttentionRecord
 from afp.kit.reduce import check_key_length, reduce_action_rows, requires_grad_any, view_column_slices
@@ -47,7 +48,7 @@ __all__ = [
     "MissingExtraError", "PolicyStates", "TinyCase", "TokenGrid", "ViewGrid", "batch_size_of", "causal_row_mask",
     "check_attention", "check_capture_has_grad", "check_key_length", "forward_hooks", "forward_pre_hooks",
     "in_backward", "named_trainable", "outside_checkpoint", "patched_attributes", "plain_info", "probe_attention",
-    "probe_attention_rows", "recording", "reduce_action_rows", "require_package", "requires_grad_any", "toy_batch",
+    "probe_attention_rows", "recording", "reduce_action_rows", "sdpa_probe_attention", "require_package", "requires_grad_any", "toy_batch",
     "toy_case", "toy_dataset", "unwrap_policy", "view_column_slices",
 ]
 

@@ -42,6 +42,7 @@ __all__ = [
     "in_backward",
     "outside_checkpoint",
     "check_capture_has_grad",
+    "sdpa_probe_attention",
 ]
 
 
@@ -320,3 +321,96 @@ class LayerProbes:
 
     def mean(self) -> torch.Tensor:
         return self.stacked().mean(dim=0)
+
+
+def _select_rows_and_mask(
+    q: torch.Tensor, k: torch.Tensor, query_rows: torch.Tensor | Sequence[int] | None, mask: torch.Tensor | None,
+    rows_already_selected: bool,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+    """``(q rows [B, H, R, d], keep [B|1, H|1, R, Lk] bool or None, bias like keep or None)``, as the probe selects them."""
+    b, h, lq, d, hk, lk = _check_qk(q, k)
+    rows = None if query_rows is None else _as_index(query_rows, "query_rows", q.device)
+    if rows_already_selected:
+        q_sel, n_rows = q, lq
+    else:
+        if rows is None:
+            raise ValueError("query_rows is required unless rows_already_selected=True")
+        if rows.numel() == 0:
+            raise ValueError("query_rows is empty: select at least one query row")
+        if int(rows.min()) < 0 or int(rows.max()) >= lq:
+            raise IndexError(f"query_rows must lie in [0, {lq}), got values in [{int(rows.min())}, {int(rows.max())}]")
+        q_sel, n_rows = _gather_rows(q, rows, dim=2), rows.shape[-1]
+    keep, bias = _keep_and_bias(mask)
+    if keep is None:
+        return q_sel, None, None
+    m_rows = keep.shape[-2] if keep.dim() >= 2 else 1
+    if (rows_already_selected and m_rows in (1, n_rows)) or (m_rows == n_rows and m_rows != lq):
+        sel, mask_lq = None, m_rows
+    else:
+        if rows is None:
+            raise ValueError("the mask has full query length; pass query_rows to select its rows")
+        sel, mask_lq = rows, (m_rows if rows_already_selected else lq)
+    keep = _mask_rows(keep, sel, b, h, mask_lq, lk, n_rows)
+    bias = None if bias is None else _mask_rows(bias, sel, b, h, mask_lq, lk, n_rows)
+    return q_sel, keep, bias
+
+
+def sdpa_probe_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    query_rows: torch.Tensor | Sequence[int] | None,
+    key_cols: torch.Tensor | Sequence[int],
+    *,
+    mask: torch.Tensor | None = None,
+    scale: float | None = None,
+    rows_already_selected: bool = False,
+) -> ProbeResult:
+    """:func:`probe_attention` through the fused ``scaled_dot_product_attention`` kernel (the values trick).
+
+    With the selected query rows, the layer's keys and, as values, the identity over the image-key columns
+    (in chunks exactly the head size wide, so kernels that need ``Ev == E`` accept them), SDPA returns exactly
+    those rows' attention probabilities on the image keys, differentiable in ``q`` and ``k``, without a score
+    matrix in memory. Whichever SDPA backend is enabled runs it (callers pin one with
+    ``torch.nn.attention.sdpa_kernel``); on the CPU that is the flash kernel, which takes masks and GQA. CUDA's
+    flash kernel takes no arbitrary mask, so masked hosts get the memory-efficient kernel there.
+    The result equals :func:`probe_attention`'s to float rounding (the tests hold it to 1e-6 in float32).
+    """
+    import torch.nn.functional as F
+
+    b, h, _, d, hk, lk = _check_qk(q, k)
+    cols = _as_index(key_cols, "key_cols", q.device)
+    if cols.dim() != 1 or cols.numel() == 0:
+        raise ValueError(f"key_cols must be a non-empty 1-D list of key positions, got shape {tuple(cols.shape)}")
+    if int(cols.min()) < 0 or int(cols.max()) >= lk:
+        raise IndexError(f"key_cols must lie in [0, {lk}), got values in [{int(cols.min())}, {int(cols.max())}]")
+    q_sel, keep, bias = _select_rows_and_mask(q, k, query_rows, mask, rows_already_selected)
+    n_rows = q_sel.shape[2]
+    attn_mask = None
+    if keep is not None:
+        row_ok = torch.broadcast_to(keep, (b, h, n_rows, lk)).any(dim=-1)  # [B, H, R]
+        # A row with no allowed key has no distribution; let it see every key, then zero its output (no NaN).
+        keep = keep | ~row_ok[..., None]
+        if bias is None:
+            attn_mask = keep
+        else:
+            attn_mask = torch.where(keep, torch.where(torch.isfinite(bias), bias, 0.0), float("-inf")).to(q.dtype)
+        valid_rows = row_ok.all(dim=1)
+    else:
+        row_ok = None
+        valid_rows = torch.ones(b, n_rows, dtype=torch.bool, device=q.device)
+    n = cols.numel()
+    parts = []
+    for start in range(0, n, d):
+        chunk = cols[start:start + d]
+        eye = torch.zeros(lk, d, dtype=q.dtype, device=q.device)
+        eye[chunk, torch.arange(chunk.numel(), device=q.device)] = 1.0
+        v = eye.expand(b, hk, lk, d)
+        out = F.scaled_dot_product_attention(q_sel, k, v, attn_mask=attn_mask, scale=scale, enable_gqa=hk != h)
+        parts.append(out[..., : chunk.numel()])
+    img = torch.cat(parts, dim=-1).to(torch.float32)  # [B, H, R, N]
+    if row_ok is not None:
+        img = img * row_ok[..., None].to(img.dtype)
+    weight = valid_rows.to(img.dtype)
+    n_valid = weight.sum(dim=1).clamp(min=1.0)
+    att = torch.einsum("bhrn,br->bn", img, weight) / (h * n_valid).unsqueeze(-1)
+    return ProbeResult(att, valid_rows)

@@ -22,7 +22,7 @@ from typing import Sequence
 
 import torch
 
-from afp.kit.probe import in_backward, probe_attention
+from afp.kit.probe import in_backward, probe_attention, sdpa_probe_attention
 from afp.kit.reduce import check_key_length, reduce_action_rows, view_column_slices
 from afp.protocol import TokenGrid
 
@@ -82,13 +82,20 @@ class AttentionRecord:
         mask: torch.Tensor | None = None,
         scale: float | None = None,
         rows_already_selected: bool = False,
+        kernel: str = "probe",
     ) -> None:
-        """Record a layer from queries ``[B, H, Lq, d]`` and keys ``[B, Hk, Lk, d]`` (SDPA conventions)."""
+        """Record a layer from queries ``[B, H, Lq, d]`` and keys ``[B, Hk, Lk, d]`` (SDPA conventions).
+
+        ``kernel="probe"`` recomputes the selected rows' scores (:func:`probe_attention`); ``kernel="sdpa"``
+        reads them through the fused SDPA kernel with the values trick (:func:`sdpa_probe_attention`).
+        """
         if in_backward():
             return
+        if kernel not in ("probe", "sdpa"):
+            raise ValueError(f"kernel must be 'probe' or 'sdpa', got {kernel!r}")
         check_key_length(k.shape[-2], self.grid, f"layer {layer_id}")
-        res = probe_attention(q, k, rows, self.grid.key_indices(), mask=mask, scale=scale,
-                              rows_already_selected=rows_already_selected)
+        fn = probe_attention if kernel == "probe" else sdpa_probe_attention
+        res = fn(q, k, rows, self.grid.key_indices(), mask=mask, scale=scale, rows_already_selected=rows_already_selected)
         ref = None
         if self.reference:
             ref = _reference_qk(q, k, rows, self.grid, mask, scale, rows_already_selected)
