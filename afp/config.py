@@ -12,6 +12,12 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from afp.errors import UserError
+
+
+class ConfigError(UserError, ValueError):
+    """A config file or ``--set`` override is malformed (``afp finetune``, ``afp masker train``, ``afp demo``)."""
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
@@ -94,25 +100,47 @@ class FinetuneConfig(_Strict):
 RESUMABLE_CHANGES = {"steps", "log_every", "save_every", "keep_checkpoints", "num_workers", "output_dir"}
 
 
+def _parse_value(text: str) -> Any:
+    """``--set`` values are YAML scalars/lists (``3``, ``1e-4``, ``true``, ``[18, 30]``, ``null``); other text stays text."""
+    if not text.strip():
+        return None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
 def parse_set(assignments: list[str]) -> dict[str, Any]:
     """``["afp.lam=0.5", "policy.dim_model=64"]`` -> nested dict; values parsed as YAML scalars/lists."""
     out: dict[str, Any] = {}
     for item in assignments:
         if "=" not in item:
-            raise ValueError(f"--set expects key=value, got {item!r}")
+            raise ConfigError(f"--set expects key=value, got {item!r}")
         key, raw = item.split("=", 1)
-        key = key.strip()
-        if not key:
-            raise ValueError(f"--set has an empty key in {item!r}")
-        value = yaml.safe_load(raw) if raw.strip() else None
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise ConfigError(f"--set has an empty key in {item!r}")
         node = out
-        parts = key.split(".")
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise ValueError(f"--set {key}: {p} is not a section")
-        node[parts[-1]] = value
+                raise ConfigError(f"--set {key.strip()}: {p!r} is not a section")
+        node[parts[-1]] = _parse_value(raw)
     return out
+
+
+def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """The mapping in a YAML config file; a missing file, bad YAML or a non-mapping is a :class:`ConfigError`."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {p} not found")
+    try:
+        loaded = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{p} is not valid YAML: {e}") from e
+    if not isinstance(loaded, dict):
+        raise ConfigError(f"config file {p} must hold a mapping of config fields, got {type(loaded).__name__}")
+    return loaded
 
 
 def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
@@ -128,22 +156,15 @@ def deep_merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 def load_config(path: str | Path | None = None, *, options: dict[str, Any] | None = None,
                 sets: list[str] | None = None) -> FinetuneConfig:
     """YAML file, then explicit options, then ``--set`` overrides; raises pydantic ``ValidationError``."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.exists():
-            raise FileNotFoundError(f"config file {p} not found")
-        loaded = yaml.safe_load(p.read_text()) or {}
-        if not isinstance(loaded, dict):
-            raise ValueError(f"config file {p} must hold a mapping, got {type(loaded).__name__}")
-        data = loaded
+    data: dict[str, Any] = read_yaml_mapping(path) if path is not None else {}
     data = deep_merge(data, {k: v for k, v in (options or {}).items() if v is not None})
     data = deep_merge(data, parse_set(sets or []))
     return FinetuneConfig.model_validate(data)
 
 
-def format_validation_error(e: ValidationError) -> str:
-    lines = ["invalid configuration:"]
+def format_validation_error(e: ValidationError, title: str = "invalid configuration:") -> str:
+    """``title`` then one line per bad field: ``  afp.mode: Input should be ...``."""
+    lines = [title] if title else []
     for err in e.errors():
         loc = ".".join(str(x) for x in err["loc"]) or "(root)"
         lines.append(f"  {loc}: {err['msg']}")

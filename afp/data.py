@@ -13,13 +13,15 @@ from typing import Any, Sequence
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from afp.constants import MASK_STORE_DIRNAME, camera_short_name, mask_feature_key
+from afp.errors import UserError
 from afp.extras import require_package
-from afp.mask_store import MaskStore, MaskStoreError, camera_short_name, mask_feature_key
+from afp.mask_store import MaskStore, MaskStoreError
 
-DEFAULT_STORE_DIRNAME = "afp_masks"
+DEFAULT_STORE_DIRNAME = MASK_STORE_DIRNAME  # kept for callers of the old name
 
 
-class DatasetError(RuntimeError):
+class DatasetError(UserError, RuntimeError):
     """The dataset (or its masks) cannot be used as asked; the message says why."""
 
 
@@ -138,7 +140,7 @@ class MaskedLeRobotDataset(Dataset):
 def batch_indices(step: int, batch_size: int, n: int, seed: int) -> list[int]:
     """Sample indices of training step ``step``: epochs of seeded permutations, read in order."""
     if n <= 0:
-        raise ValueError("dataset is empty")
+        raise DatasetError("the dataset has no frames: collect or choose a dataset with episodes")
     start = step * batch_size
     out: list[int] = []
     epoch, pos = divmod(start, n)

@@ -9,7 +9,7 @@ library users keep catching them.
 
 from __future__ import annotations
 
-__all__ = ["AfpError", "UserError", "USER_ERROR_EXIT_CODE"]
+__all__ = ["AfpError", "OutputExistsError", "UserError", "USER_ERROR_EXIT_CODE"]
 
 #: The exit code of every CLI command for a user mistake.
 USER_ERROR_EXIT_CODE = 2
@@ -21,3 +21,7 @@ class AfpError(Exception):
 
 class UserError(AfpError):
     """A problem in the user's input or environment, with a message that names the fix (CLI exit code 2)."""
+
+
+class OutputExistsError(UserError, FileExistsError):
+    """An output folder that must be new already exists; the message names it and the way out."""

@@ -11,6 +11,8 @@ import importlib
 import importlib.util
 from types import ModuleType
 
+from afp.errors import UserError
+
 # Which importable modules each afp extra provides. Keep in sync with pyproject.toml.
 EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "lerobot": ("lerobot", "transformers"),
@@ -23,7 +25,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
 }
 
 
-class MissingExtraError(ImportError):
+class MissingExtraError(UserError, ImportError):
     """An optional dependency is not installed; the message says how to install it."""
 
     def __init__(self, package: str, extra: str | None) -> None:

@@ -20,6 +20,7 @@ from typing import Any, Callable, Iterable
 import pluggy
 
 from afp import hookspecs
+from afp.errors import UserError
 from afp.extras import EXTRA_MODULES, MissingExtraError, install_hint, missing_for_extra
 
 ENTRY_POINT_GROUP = "afp"
@@ -29,7 +30,7 @@ ENV_LOAD_PLUGINS = "AFP_LOAD_PLUGINS"
 Factory = Callable[[], Any] | str
 
 
-class UnknownAdapterError(KeyError):
+class UnknownAdapterError(UserError, KeyError):
     """No adapter of that name; the message lists the known ones."""
 
     def __init__(self, name: str, known: Iterable[str]) -> None:
@@ -42,11 +43,11 @@ class UnknownAdapterError(KeyError):
         return f"unknown adapter {self.name!r}; known adapters: {known}"
 
 
-class AdapterUnavailableError(RuntimeError):
+class AdapterUnavailableError(UserError, RuntimeError):
     """The adapter is registered but cannot be used (missing extra or failed plugin)."""
 
 
-class DuplicateAdapterError(ValueError):
+class DuplicateAdapterError(UserError, ValueError):
     """Two sources registered the same adapter name."""
 
 

@@ -17,10 +17,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from afp.constants import MASK_STORE_DIRNAME, image_feature_key, mask_feature_key
+from afp.errors import OutputExistsError, UserError
 from afp.extras import require_package
-from afp.mask_store import MaskStore, mask_feature_key
+from afp.mask_store import MaskStore
 
 CAMERAS = ("top", "wrist")
+
+
+class ToyDataError(UserError, ValueError):
+    """A toy dataset request that cannot be built (the message names the bad field)."""
 
 
 @dataclass(frozen=True)
@@ -76,7 +82,7 @@ def _render(size: int, agent: np.ndarray, target: np.ndarray, distractor: np.nda
 def features(size: int, with_mask_features: bool) -> dict:
     feats: dict = {}
     for cam in CAMERAS:
-        feats[f"observation.images.{cam}"] = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+        feats[image_feature_key(cam)] = {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
     feats["observation.state"] = {"dtype": "float32", "shape": (2,), "names": ["x", "y"]}
     feats["action"] = {"dtype": "float32", "shape": (2,), "names": ["dx", "dy"]}
     if with_mask_features:
@@ -100,14 +106,14 @@ def build_toy_dataset(root: str | Path, spec: ToySpec = ToySpec(), repo_id: str 
 
     root = Path(root)
     if root.exists():
-        raise FileExistsError(f"{root} already exists; choose a new folder for the toy dataset")
+        raise OutputExistsError(f"{root} already exists; choose a new folder for the toy dataset")
     if spec.masks not in ("feature", "store", "both"):
-        raise ValueError(f"masks must be 'feature', 'store' or 'both', got {spec.masks!r}")
+        raise ToyDataError(f"masks must be 'feature', 'store' or 'both', got {spec.masks!r}")
     rng = np.random.default_rng(spec.seed)
     with_feats = spec.masks in ("feature", "both")
     ds = LeRobotDataset.create(repo_id, fps=spec.fps, features=features(spec.size, with_feats), root=root,
                                use_videos=False, image_writer_threads=0, video_backend="pyav")
-    store = MaskStore(root / "afp_masks", create=True) if spec.masks in ("store", "both") else None
+    store = MaskStore(root / MASK_STORE_DIRNAME, create=True) if spec.masks in ("store", "both") else None
     for ep in range(spec.episodes):
         agent = rng.uniform(0.15, 0.85, 2)
         target = rng.uniform(0.15, 0.85, 2)
@@ -122,7 +128,7 @@ def build_toy_dataset(root: str | Path, spec: ToySpec = ToySpec(), repo_id: str 
                            "observation.state": agent.astype(np.float32), "action": act}
             for cam in CAMERAS:
                 img, m = _render(spec.size, agent, target, distractor, tex, cam)
-                frame[f"observation.images.{cam}"] = img
+                frame[image_feature_key(cam)] = img
                 if with_feats:
                     frame[mask_feature_key(cam)] = m[None]
                 ep_masks[cam].append(m)

@@ -30,12 +30,14 @@ from typing import Callable, Iterator, Mapping, Sequence
 import numpy as np
 from PIL import Image
 
+from afp.errors import UserError
+
 _NAME_RE = re.compile(r"[^A-Za-z0-9._-]+")
 _LOCKS: dict[str, threading.Lock] = {}
 _LOCKS_GUARD = threading.Lock()
 
 
-class ExportError(RuntimeError):
+class ExportError(UserError, RuntimeError):
     """The result cannot be written where or how it was asked."""
 
 
@@ -161,7 +163,8 @@ def write_mask_store(store_root: str | Path, episode_index: int, camera: str, ma
     """
     import torch
 
-    from afp.mask_store import MaskStore, MaskStoreError, camera_short_name
+    from afp.constants import camera_short_name
+    from afp.mask_store import MaskStore, MaskStoreError
 
     store_root = Path(store_root)
     cam = camera_short_name(camera)

@@ -11,6 +11,7 @@ from afp.annotate.segment import make_segmenter
 from afp.annotate.server import AnnotateApp
 from afp.annotate.session import Session, StoreTarget
 from afp.annotate.sources import LeRobotInfo, SourceError, is_lerobot_dataset, open_source
+from afp.constants import MASK_STORE_DIRNAME
 
 
 @dataclass
@@ -58,7 +59,7 @@ def create_app(opts: LaunchOptions) -> AnnotateApp:
             ep = 0 if episode is None else int(episode)
             cam = camera or choices["cameras"][0]
             source = open_source(src, episode=ep, camera=cam)
-            store = StoreTarget(Path(opts.mask_store) if opts.mask_store else src / "afp_masks", ep, cam)
+            store = StoreTarget(Path(opts.mask_store) if opts.mask_store else src / MASK_STORE_DIRNAME, ep, cam)
             scenario = opts.scenario or src.name
             name = opts.episode or f"episode_{ep:06d}_{safe_name(cam, 'camera')}"
         else:

@@ -27,12 +27,13 @@ from typing import Callable, Mapping, Protocol, Sequence
 import numpy as np
 
 from afp.annotate.segment import Point, Segmenter, SegmenterError, _local_checkpoint
+from afp.errors import UserError
 
 FrameReader = Callable[[int], np.ndarray]
 Progress = Callable[[int, int, str], None]
 
 
-class PropagationError(RuntimeError):
+class PropagationError(UserError, RuntimeError):
     """Propagation cannot run (no key frame, missing backend or checkpoint)."""
 
 

@@ -20,10 +20,12 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
+from afp.errors import UserError
+
 Point = tuple[float, float, int]
 
 
-class SegmenterError(RuntimeError):
+class SegmenterError(UserError, RuntimeError):
     """A segmentation backend cannot run (missing package, missing checkpoint, bad prompt)."""
 
 

@@ -27,13 +27,14 @@ from PIL import Image
 
 from afp.annotate.session import Session, SessionError
 from afp.annotate.sources import SourceError
+from afp.errors import UserError
 
 STATIC_DIR = Path(__file__).parent / "static"
 MAX_BODY = 1 << 20  # 1 MiB: the API takes small JSON; nothing is uploaded
 MAX_JOBS = 16
 
 
-class PathRefused(ValueError):
+class PathRefused(UserError, ValueError):
     """A requested path would leave the folder it must stay in."""
 
 
@@ -404,7 +405,7 @@ class Handler(BaseHTTPRequestHandler):
         self._ok()
 
 
-class _HttpError(Exception):
+class _HttpError(UserError):
     def __init__(self, status: int, msg: str) -> None:
         super().__init__(msg)
         self.status, self.msg = status, msg

@@ -28,10 +28,11 @@ from typing import Callable
 import numpy as np
 
 from afp.annotate.export import export_episode, merge_layers, safe_name, write_mask_store
-from afp.atomic import atomic_write_bytes
 from afp.annotate.propagate import KeyFrame, Propagator
 from afp.annotate.segment import Segmenter
 from afp.annotate.sources import FrameSource
+from afp.atomic import atomic_write_bytes
+from afp.errors import UserError
 
 # Saturated colours that stay visible over typical scenes; cyan first (rarer in scenes than red or green).
 PALETTE = ["#00e5ff", "#ffe119", "#f032e6", "#3cb44b", "#f58231", "#4363d8", "#e6194b", "#bfef45", "#911eb4", "#fabed4"]
@@ -41,7 +42,7 @@ MAX_LAYERS = 32
 SESSION_FORMAT = "afp-annotate-session"
 
 
-class SessionError(ValueError):
+class SessionError(UserError, ValueError):
     """An edit that cannot be applied; the message is shown in the page."""
 
 

@@ -16,12 +16,15 @@ from typing import Protocol
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
+from afp.constants import image_feature_key
+from afp.errors import UserError
+
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 MAX_FRAMES = 5000  # decoded sources are held in memory; longer episodes should be split
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     """A source cannot be annotated as it is; the message tells the user what to fix."""
 
 
@@ -219,7 +222,7 @@ def open_lerobot(root: str | Path, episode: int, camera: str) -> ArraySource:
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     info = LeRobotInfo.read(root)
-    key = camera if camera.startswith("observation.") else f"observation.images.{camera}"
+    key = image_feature_key(camera)
     if key not in info.cameras:
         raise SourceError(f"camera {camera!r} not in dataset {info.root} (has {', '.join(info.cameras)})")
     if not 0 <= int(episode) < max(info.n_episodes, 1):

@@ -9,13 +9,16 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-app = typer.Typer(help="List and describe policy adapters (built-in and third-party plugins).", no_args_is_help=True)
+from afp.cli.errors import AfpTyper
+from afp.cli.options import JsonOpt
+
+app = AfpTyper(help="List and describe policy adapters (built-in and third-party plugins).", no_args_is_help=True)
 
 _STATUS_STYLE = {"ok": "green", "unavailable": "yellow", "failed": "red"}
 
 
 @app.command("list")
-def list_cmd(json_out: Annotated[bool, typer.Option("--json", help="Print a JSON array for scripts.")] = False) -> None:
+def list_cmd(json_out: JsonOpt = False) -> None:
     """Every registered adapter with its status, source, version and the extra it needs."""
     from afp.plugins import adapter_specs
 
@@ -36,20 +39,13 @@ def list_cmd(json_out: Annotated[bool, typer.Option("--json", help="Print a JSON
 @app.command("info")
 def info_cmd(
     name: Annotated[str, typer.Argument(help="Adapter name, e.g. act, smolvla, pi05, openvla.")],
-    json_out: Annotated[bool, typer.Option("--json", help="Print JSON.")] = False,
+    json_out: JsonOpt = False,
 ) -> None:
     """Token grid, trainable layers and where attention is read, for one adapter."""
-    from afp.plugins import AdapterUnavailableError, UnknownAdapterError, get_adapter, get_spec
+    from afp.plugins import get_adapter, get_spec
 
-    try:
-        spec = get_spec(name)
-        adapter = get_adapter(name)
-    except UnknownAdapterError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2) from e
-    except AdapterUnavailableError as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from e
+    spec = get_spec(name)
+    adapter = get_adapter(name)
     desc = {"name": spec.name, "source": spec.source, "version": spec.version, "extra": spec.extra, **adapter.describe()}
     if json_out:
         typer.echo(json.dumps(desc, indent=2, default=str))

@@ -7,10 +7,13 @@ from typing import Annotated, Optional
 
 import typer
 
-app = typer.Typer(
+from afp.cli.errors import AfpTyper
+from afp.cli.options import out_option
+from afp.errors import UserError
+
+app = AfpTyper(
     help="Annotate continuous task-relevance masks in a local browser page (paper Appendix B).",
     no_args_is_help=True,
-    context_settings={"help_option_names": ["-h", "--help"]},
     epilog="Examples:\n\n  afp annotate frames/ --out labels/\n\n  afp annotate demo.mp4 --port 8800\n\n"
     "  afp annotate path/to/lerobot_dataset   (choose episode and camera in the page)",
 )
@@ -22,8 +25,7 @@ Opt = typer.Option
 @app.callback(invoke_without_command=True)
 def annotate(
     source: Annotated[Path, typer.Argument(help="A folder of frames, a video file, or a LeRobot dataset root.")],
-    out: Annotated[Optional[Path], Opt("--out", "-o",
-                                       help="Output folder (default: <SOURCE's parent>/afp_annotations).")] = None,
+    out: Annotated[Optional[Path], out_option("Output folder (default: <SOURCE's parent>/afp_annotations).")] = None,
     port: Annotated[int, Opt(help="Port to listen on (0 picks a free one).")] = 8765,
     host: Annotated[str, Opt(help="Address to bind. Anything but 127.0.0.1 exposes your data to the network.")] = (
         "127.0.0.1"),
@@ -46,30 +48,20 @@ def annotate(
 ) -> None:
     """Start the server and print its URL; Ctrl+C stops it (work is autosaved as you go)."""
     from afp.annotate.launch import LaunchOptions, create_app
-    from afp.annotate.propagate import PropagationError
-    from afp.annotate.segment import SegmenterError
     from afp.annotate.server import make_server, url_of
-    from afp.annotate.sources import SourceError
-    from afp.extras import MissingExtraError
 
     if not 0 <= port <= 65535:
-        typer.echo(f"error: --port must be in 0..65535, got {port}", err=True)
-        raise typer.Exit(1)
+        raise UserError(f"--port must be in 0..65535, got {port}")
     prop_ckpt = matanyone_checkpoint if propagator == "matanyone" else sam2_checkpoint
     opts = LaunchOptions(source=source, out=out, segmenter=segmenter, propagator=propagator,
                          sam2_checkpoint=str(sam2_checkpoint) if sam2_checkpoint else None,
                          propagator_checkpoint=str(prop_ckpt) if prop_ckpt else None, scenario=scenario,
                          episode=episode, mask_store=mask_store, camera=camera, episode_index=episode_index)
-    try:
-        web = create_app(opts)
-    except (SourceError, SegmenterError, PropagationError, MissingExtraError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(2 if "unknown" in str(e) else 1)
+    web = create_app(opts)
     try:
         server = make_server(web, host=host, port=port)
     except OSError as e:
-        typer.echo(f"error: cannot listen on {host}:{port}: {e.strerror or e} (try --port 0)", err=True)
-        raise typer.Exit(1)
+        raise UserError(f"cannot listen on {host}:{port}: {e.strerror or e} (try --port 0)") from e
     if host not in ("127.0.0.1", "localhost", "::1"):
         typer.echo(f"warning: listening on {host}: anyone who can reach this machine can read these frames and masks",
                    err=True)

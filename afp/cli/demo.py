@@ -7,12 +7,15 @@ from typing import Annotated, Optional
 
 import typer
 
+from afp.cli.options import out_option, set_option
+from afp.errors import UserError
+
 
 def demo_cmd(
     quick: Annotated[bool, typer.Option("--quick", help="Tiny everything (~3 min): checks the pipeline, not the science.")] = False,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Output folder (default runs/demo, or runs/demo_quick).")] = None,
+    out: Annotated[Optional[Path], out_option("Output folder (default runs/demo, or runs/demo_quick).")] = None,
     masks: Annotated[str, typer.Option("--masks", help="predicted (masker, the full AFP loop) or gt (ground truth, to compare).")] = "predicted",
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override a demo field: policy.lam=3, eval.episodes=20.")] = None,
+    set_: Annotated[Optional[list[str]], set_option("Override a demo field: policy.lam=3, eval.episodes=20.")] = None,
     fresh: Annotated[bool, typer.Option("--fresh", help="Delete --out first instead of resuming the stages finished there.")] = False,
 ) -> None:
     """Scripted demos -> masker -> ACT fine-tuned direct and with AFP -> diagnosis + rollouts -> report.html.
@@ -20,42 +23,28 @@ def demo_cmd(
     Re-running the same command resumes: finished stages are reused, an interrupted fine-tune continues
     from its last checkpoint.
     """
-    from pydantic import ValidationError
     from rich.console import Console
     from rich.table import Table
 
     from afp.config import parse_set
     from afp.demo.config import demo_config
-    from afp.demo.stages import DemoStateError
 
     console = Console(soft_wrap=True)
     err = Console(stderr=True, soft_wrap=True)
     if masks not in ("predicted", "gt"):
-        err.print(f"[bold red]error:[/] --masks must be 'predicted' or 'gt', got {masks!r}")
-        raise typer.Exit(2)
-    try:
-        overrides = parse_set(set_ or [])
-        overrides["masks"] = masks
-        cfg = demo_config(quick, overrides)
-    except (ValueError, ValidationError) as e:
-        err.print(f"[bold red]error:[/] invalid demo configuration: {e}", highlight=False)
-        raise typer.Exit(1) from e
+        raise UserError(f"--masks must be 'predicted' or 'gt', got {masks!r}")
+    overrides = parse_set(set_ or [])
+    overrides["masks"] = masks
+    cfg = demo_config(quick, overrides)
     out = out or Path("runs") / ("demo_quick" if quick else "demo")
 
     from afp.demo.pipeline import run_demo
-    from afp.extras import MissingExtraError
-    from afp.sim.backend import RenderingUnavailableError
-    from afp.sim.collect import CollectError
-    from afp.trainer import TrainingError
 
     try:
         result = run_demo(cfg, out, fresh=fresh, log=lambda m: console.print(f"[bold cyan]demo[/] {m}", highlight=False))
     except KeyboardInterrupt:
         err.print(f"interrupted; finished stages are kept in {out}. Run the same command again to resume.")
         raise typer.Exit(130)
-    except (DemoStateError, MissingExtraError, RenderingUnavailableError, CollectError, TrainingError) as e:
-        err.print(f"[bold red]error:[/] {e}", highlight=False)
-        raise typer.Exit(1) from e
     rows = result["headline"]
     table = Table(title=f"afp demo ({cfg.preset}): direct vs AFP on {cfg.data.task}, 95% intervals")
     table.add_column("metric")

@@ -1,17 +1,17 @@
-"""Entry point of the ``afp`` command: mounts each sub-app module that is present."""
+"""Entry point of the ``afp`` command: mounts the built-in sub-apps listed in ``SUBCOMMANDS``."""
 
 from __future__ import annotations
 
 import importlib
-import importlib.util
 
 import typer
 
-app = typer.Typer(
+from afp.cli.errors import AfpTyper
+
+app = AfpTyper(
     name="afp",
     help="Artificial Foveated Perception: ground a robot policy's attention on what matters for the task.",
     no_args_is_help=True,
-    context_settings={"help_option_names": ["-h", "--help"]},
     epilog="Examples: afp demo | afp adapters list | afp sim tasks | afp finetune --adapter act --dataset data/toy",
 )
 
@@ -30,19 +30,19 @@ SUBCOMMANDS: list[tuple[str, str]] = [
 ]
 
 
-def _mount() -> None:
-    for module_name, command in SUBCOMMANDS:
-        full = f"afp.cli.{module_name}"
-        if importlib.util.find_spec(full) is None:
-            continue
-        module = importlib.import_module(full)
+def _mount(root: typer.Typer, subcommands: list[tuple[str, str]]) -> None:
+    """Mount every built-in sub-app; each must import (a missing one is a broken install, not an option)."""
+    for module_name, command in subcommands:
+        module = importlib.import_module(f"afp.cli.{module_name}")
         if hasattr(module, "register"):
-            module.register(app)
+            module.register(root)
         elif hasattr(module, "app"):
-            app.add_typer(module.app, name=command)
+            root.add_typer(module.app, name=command)
+        else:
+            raise ImportError(f"afp.cli.{module_name} defines neither `app` nor `register(app)`")
 
 
-_mount()
+_mount(app, SUBCOMMANDS)
 
 
 def main() -> None:

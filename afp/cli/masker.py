@@ -7,10 +7,13 @@ from typing import Annotated, Optional
 
 import typer
 
-app = typer.Typer(
+from afp.cli.errors import AfpTyper
+from afp.cli.options import ConfigOpt, OptionalDeviceOpt, dataset_option, out_option, seed_option, set_option
+from afp.errors import UserError
+
+app = AfpTyper(
     help="Train AFP's task-conditioned mask predictor (MobileNetV3 + deformable transformer + FiLM).",
     no_args_is_help=True,
-    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 
@@ -21,37 +24,32 @@ def _group() -> None:
 
 @app.command("train")
 def train_cmd(
-    data: Annotated[Optional[str], typer.Option("--data", "-d", help="Paper-layout folder or LeRobot v3 dataset with masks.")] = None,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Run folder (checkpoints, log.jsonl, curves.png).")] = None,
-    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="YAML with any TrainConfig fields.")] = None,
+    data: Annotated[Optional[str], dataset_option("Paper-layout folder or LeRobot v3 dataset with masks.", "--data")] = None,
+    out: Annotated[Optional[Path], out_option("Run folder (checkpoints, log.jsonl, curves.png).")] = None,
+    config: ConfigOpt = None,
     preset: Annotated[Optional[str], typer.Option("--preset", help="Model sizes: reference (paper) or small (CPU).")] = None,
     epochs: Annotated[Optional[int], typer.Option("--epochs", help="Training epochs.")] = None,
     max_steps: Annotated[Optional[int], typer.Option("--max-steps", help="Stop after this many optimiser steps.")] = None,
     batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Clips per batch.")] = None,
     text_encoder: Annotated[Optional[str], typer.Option("--text-encoder", help="minilm (offline default), clip, or hashing (tests only).")] = None,
-    device: Annotated[Optional[str], typer.Option("--device", help="cpu, cuda or mps.")] = None,
-    seed: Annotated[Optional[int], typer.Option("--seed", help="Seed for init, clip sampling and order.")] = None,
-    set_: Annotated[Optional[list[str]], typer.Option("--set", help="Override a field: model.d_model=128, data.short_side=160.")] = None,
+    device: OptionalDeviceOpt = None,
+    seed: Annotated[Optional[int], seed_option("Seed for init, clip sampling and order.")] = None,
+    set_: Annotated[Optional[list[str]], set_option("Override a field: model.d_model=128, data.short_side=160.")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its latest checkpoint.")] = False,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar.")] = False,
 ) -> None:
     """Train the masker on (frames, instruction, continuous mask) data.
 
-    Example: afp masker train --data data/afp_dataset --out runs/masker --preset small --set data.short_side=160
+    Example: afp masker train --dataset data/afp_dataset --out runs/masker --preset small --set data.short_side=160
     """
     from rich.console import Console
 
-    from afp.extras import MissingExtraError
-    from afp.masker.checkpoint import CheckpointError
-    from afp.masker.config import ConfigError, load_train_config
-    from afp.masker.sources import DataSourceError
-    from afp.masker.text import TextEncoderError
+    from afp.masker.config import load_train_config
 
     console = Console(stderr=True, soft_wrap=True)
-    saved = out / "config.yaml" if (resume and out is not None and config is None) else None
     if resume and out is None:
-        console.print("[red]error: --resume needs --out (the run folder to continue)[/red]")
-        raise typer.Exit(1)
+        raise UserError("--resume needs --out (the run folder to continue)")
+    saved = out / "config.yaml" if (resume and out is not None and config is None) else None
     fields = {"preset": preset, "epochs": epochs, "max_steps": max_steps, "batch_size": batch_size, "device": device,
               "seed": seed, "out_dir": str(out) if out else None}
     if data is not None:
@@ -60,20 +58,11 @@ def train_cmd(
         fields["model"] = {"text_encoder": text_encoder}
     if no_progress:
         fields["progress"] = False
-    try:
-        cfg = load_train_config(config or (saved if saved and saved.exists() else None), set_ or [], **fields)
-    except ConfigError as e:
-        console.print(f"[red]error: {e}[/red]")
-        raise typer.Exit(1) from e
+    cfg = load_train_config(config or (saved if saved and saved.exists() else None), set_ or [], **fields)
     if cfg.data.root is None:
-        console.print("[red]error: no training data: pass --data DIR or set data.root in the config[/red]")
-        raise typer.Exit(1)
+        raise UserError("no training data: pass --dataset DIR or set data.root in the config")
     from afp.masker.train import train
 
-    try:
-        result = train(cfg, resume=resume, console=console)
-    except (CheckpointError, DataSourceError, TextEncoderError, MissingExtraError, ValueError) as e:
-        console.print(f"[red]error: {e}[/red]")
-        raise typer.Exit(1) from e
+    result = train(cfg, resume=resume, console=console)
     if result.val and "soft_iou" in result.val:
         console.print(f"final validation: Soft-IoU {result.val['soft_iou']:.3f}, MAE {result.val['mae']:.4f}")

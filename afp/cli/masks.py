@@ -7,23 +7,25 @@ from typing import Annotated, Optional
 
 import typer
 
-app = typer.Typer(
+from afp.cli.errors import AfpTyper
+from afp.cli.options import DatasetOpt, DeviceOpt, dataset_option, out_option
+
+app = AfpTyper(
     help="Write masks for a LeRobot dataset with a trained masker (a mask store), and show them.",
     no_args_is_help=True,
-    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 
 @app.command("predict")
 def predict_cmd(
     model: Annotated[Path, typer.Option("--model", "-m", help="Masker checkpoint folder (or a run folder: its latest).")],
-    dataset: Annotated[Path, typer.Option("--dataset", "-d", help="LeRobot v3 dataset folder.")],
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Mask store to write (default <dataset>/afp_masks).")] = None,
+    dataset: DatasetOpt,
+    out: Annotated[Optional[Path], out_option("Mask store to write (default <dataset>/afp_masks).")] = None,
     batch_size: Annotated[int, typer.Option("--batch-size", help="T-frame windows per forward pass.")] = 8,
     short_side: Annotated[Optional[int], typer.Option("--short-side", help="Model input short side (default: as trained).")] = None,
     camera: Annotated[Optional[list[str]], typer.Option("--camera", help="Only these cameras (repeatable).")] = None,
     episode: Annotated[Optional[list[int]], typer.Option("--episode", help="Only these episodes (repeatable).")] = None,
-    device: Annotated[str, typer.Option("--device", help="cpu, cuda or mps.")] = "cpu",
+    device: DeviceOpt = "cpu",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo episodes already in the store.")] = False,
     write_dataset: Annotated[Optional[Path], typer.Option("--write-dataset", help="Also write a dataset copy with the masks as features.")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar.")] = False,
@@ -34,33 +36,23 @@ def predict_cmd(
     """
     from rich.console import Console
 
-    from afp.extras import MissingExtraError
-    from afp.mask_store import MaskStoreError
-    from afp.masker.checkpoint import CheckpointError
     from afp.masker.predict import predict_dataset, write_masks_into_dataset
-    from afp.masker.sources import DataSourceError
-    from afp.masker.text import TextEncoderError
 
     console = Console(stderr=True, soft_wrap=True)
-    try:
-        result = predict_dataset(model, dataset, out, cameras=camera, episodes=episode, batch_size=batch_size,
-                                 short_side=short_side, device=device, overwrite=overwrite,
-                                 progress=not no_progress, console=console)
-        if write_dataset is not None:
-            path = write_masks_into_dataset(dataset, result.store, write_dataset, progress=not no_progress)
-            console.print(f"dataset copy with mask features: {path}")
-    except (CheckpointError, DataSourceError, MaskStoreError, TextEncoderError, MissingExtraError, ValueError,
-            FileExistsError) as e:
-        console.print(f"[red]error: {e}[/red]")
-        raise typer.Exit(1) from e
+    result = predict_dataset(model, dataset, out, cameras=camera, episodes=episode, batch_size=batch_size,
+                             short_side=short_side, device=device, overwrite=overwrite,
+                             progress=not no_progress, console=console)
+    if write_dataset is not None:
+        path = write_masks_into_dataset(dataset, result.store, write_dataset, progress=not no_progress)
+        console.print(f"dataset copy with mask features: {path}")
 
 
 @app.command("show")
 def show_cmd(
     store: Annotated[Path, typer.Option("--store", "-s", help="Mask store.")],
-    dataset: Annotated[Path, typer.Option("--dataset", "-d", help="LeRobot v3 dataset the masks belong to.")],
+    dataset: Annotated[Path, dataset_option("LeRobot v3 dataset the masks belong to.")],
     episode: Annotated[int, typer.Option("--episode", "-e", help="Episode index.")] = 0,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="PNG to write (default masks_episode_<N>.png).")] = None,
+    out: Annotated[Optional[Path], out_option("PNG to write (default masks_episode_<N>.png).")] = None,
     frames: Annotated[int, typer.Option("--frames", help="Frames in the strip.")] = 8,
     gif: Annotated[bool, typer.Option("--gif/--no-gif", help="Also write an animated GIF beside the PNG.")] = True,
 ) -> None:
@@ -70,17 +62,10 @@ def show_cmd(
     """
     from rich.console import Console
 
-    from afp.extras import MissingExtraError
-    from afp.mask_store import MaskStoreError
     from afp.masker.overlay import show_episode
-    from afp.masker.sources import DataSourceError
 
     console = Console(stderr=True, soft_wrap=True)
     target = out or Path(f"masks_episode_{episode:06d}.png")
-    try:
-        paths = show_episode(store, dataset, episode, target, n=frames, gif=gif)
-    except (MaskStoreError, DataSourceError, MissingExtraError, ValueError) as e:
-        console.print(f"[red]error: {e}[/red]")
-        raise typer.Exit(1) from e
+    paths = show_episode(store, dataset, episode, target, n=frames, gif=gif)
     for p in paths:
         console.print(f"wrote {p}")

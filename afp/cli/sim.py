@@ -8,55 +8,23 @@ from typing import Annotated, Optional
 
 import typer
 
-app = typer.Typer(
+from afp.cli.errors import AfpTyper
+from afp.cli.options import JsonOpt, adapter_option, device_option, out_option, seed_option
+
+app = AfpTyper(
     name="sim",
     help="Simulated ID/OOD benchmark on robosuite: tasks, scripted demonstrations with ground-truth masks, rollouts.",
     no_args_is_help=True,
-    context_settings={"help_option_names": ["-h", "--help"]},
 )
 
 TaskOpt = Annotated[str, typer.Option("--task", "-t", help="Task name (see `afp sim tasks`).")]
 SettingOpt = Annotated[str, typer.Option("--setting", help="id (training scenes) or ood (with distractors).")]
-SeedOpt = Annotated[int, typer.Option("--seed", help="First episode seed; episode i uses seed + i.")]
-
-
-def _fail(msg: str, code: int = 1) -> None:
-    from rich.console import Console
-
-    Console(stderr=True, soft_wrap=True).print(f"[bold red]error:[/] {msg}", highlight=False)
-    raise typer.Exit(code)
-
-
-def _task_or_exit(name: str):
-    from afp.sim.tasks import UnknownTaskError, get_task
-
-    try:
-        return get_task(name)
-    except UnknownTaskError as e:
-        _fail(str(e), 2)
-
-
-def _setting_or_exit(setting: str) -> str:
-    from afp.sim.scene import check_setting
-
-    try:
-        return check_setting(setting)
-    except ValueError as e:
-        _fail(str(e), 2)
-
-
-def _sim_errors():
-    from afp.extras import MissingExtraError
-    from afp.sim.backend import RenderingUnavailableError
-    from afp.sim.collect import CollectError
-    from afp.sim.evaluate import EvalError
-
-    return (MissingExtraError, RenderingUnavailableError, CollectError, EvalError)
+SeedOpt = Annotated[int, seed_option("First episode seed; episode i uses seed + i.")]
 
 
 @app.command("tasks")
 def tasks_cmd(
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    as_json: JsonOpt = False,
     measure: Annotated[int, typer.Option("--measure", help="Re-measure each expert over N episodes per setting (slow).")] = 0,
     task: Annotated[Optional[str], typer.Option("--task", "-t", help="Only this task (with --measure).")] = None,
     seed: SeedOpt = 0,
@@ -66,19 +34,16 @@ def tasks_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    from afp.sim.tasks import TASKS, measured_expert_success
+    from afp.sim.tasks import TASKS, get_task, measured_expert_success
 
-    names = list(TASKS) if task is None else [_task_or_exit(task).name]
+    names = list(TASKS) if task is None else [get_task(task).name]
     results = measured_expert_success()
     if measure > 0:
         from afp.sim.measure import measure_expert
 
-        try:
-            for name in names:
-                results[name] = measure_expert(name, measure, seed)
-                Console(stderr=True).print(f"measured {name}: {results[name]}")
-        except _sim_errors() as e:
-            _fail(str(e))
+        for name in names:
+            results[name] = measure_expert(name, measure, seed)
+            Console(stderr=True).print(f"measured {name}: {results[name]}")
         if write is not None:
             write.write_text(json.dumps(results, indent=2) + "\n")
     rows = []
@@ -105,7 +70,7 @@ def tasks_cmd(
 @app.command("collect")
 def collect_cmd(
     task: TaskOpt,
-    out: Annotated[Path, typer.Option("--out", "-o", help="Dataset folder to create (LeRobot v3 + afp_masks/).")],
+    out: Annotated[Path, out_option("Dataset folder to create (LeRobot v3 + afp_masks/).")],
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Successful episodes to keep.")] = 10,
     setting: SettingOpt = "id",
     cameras: Annotated[str, typer.Option("--cameras", help="Comma-separated camera names.")] = "agentview,robot0_eye_in_hand",
@@ -122,25 +87,25 @@ def collect_cmd(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from afp.constants import MASK_STORE_DIRNAME
     from afp.sim.collect import CollectConfig, collect
+    from afp.sim.scene import check_setting
+    from afp.sim.tasks import get_task
 
-    spec = _task_or_exit(task)
-    setting = _setting_or_exit(setting)
+    spec = get_task(task)
+    setting = check_setting(setting)
     cams = tuple(c.strip() for c in cameras.split(",") if c.strip())
     config = CollectConfig(spec.name, episodes, setting, cams, size, seed, max_attempts)
-    try:
-        with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn()) as bar:
-            job = bar.add_task(f"{spec.name} ({setting})", total=episodes, info="")
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"), TimeElapsedColumn()) as bar:
+        job = bar.add_task(f"{spec.name} ({setting})", total=episodes, info="")
 
-            def on_attempt(s: int, ok: bool, kept: int, failed: int) -> None:
-                bar.update(job, completed=kept, info=f"failures {failed}, last seed {s}")
+        def on_attempt(s: int, ok: bool, kept: int, failed: int) -> None:
+            bar.update(job, completed=kept, info=f"failures {failed}, last seed {s}")
 
-            report = collect(config, out, workers=workers, repo_id=repo_id, overwrite=overwrite, on_attempt=on_attempt)
-    except _sim_errors() as e:
-        _fail(str(e))
+        report = collect(config, out, workers=workers, repo_id=repo_id, overwrite=overwrite, on_attempt=on_attempt)
     typer.echo(
         f"wrote {report.episodes} episodes ({report.frames} frames) to {report.out}; "
-        f"expert failures: {report.failures} of {len(report.attempted_seeds)} attempts; masks in {Path(report.out) / 'afp_masks'}"
+        f"expert failures: {report.failures} of {len(report.attempted_seeds)} attempts; masks in {Path(report.out) / MASK_STORE_DIRNAME}"
     )
 
 
@@ -148,31 +113,30 @@ def collect_cmd(
 def eval_cmd(
     policy: Annotated[Path, typer.Option("--policy", "-p", help="Folder written by a LeRobot policy's save_pretrained.")],
     task: TaskOpt,
-    adapter: Annotated[str, typer.Option("--adapter", "-a", help="Policy family; LeRobot checkpoints load with LeRobot.")] = "lerobot",
+    adapter: Annotated[str, adapter_option("Policy family; LeRobot checkpoints load with LeRobot.")] = "lerobot",
     setting: SettingOpt = "id",
     episodes: Annotated[int, typer.Option("--episodes", "-n", help="Rollouts.")] = 10,
     seed: SeedOpt = 1000,
-    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Results folder (default runs/sim_eval/<task>_<setting>).")] = None,
+    out: Annotated[Optional[Path], out_option("Results folder (default runs/sim_eval/<task>_<setting>).")] = None,
     horizon: Annotated[Optional[int], typer.Option("--horizon", help="Steps per rollout (default: the task's).")] = None,
-    device: Annotated[str, typer.Option("--device", help="torch device for the policy.")] = "cpu",
+    device: Annotated[str, device_option("torch device for the policy: cpu, cuda[:N] or mps.")] = "cpu",
 ) -> None:
     """Closed-loop rollouts of a saved policy; success rate with a Wilson 95% interval, JSON + PNG strips."""
     from rich.console import Console
 
     from afp.sim.evaluate import evaluate, loader_for_adapter
+    from afp.sim.scene import check_setting
+    from afp.sim.tasks import get_task
 
-    spec = _task_or_exit(task)
-    setting = _setting_or_exit(setting)
+    spec = get_task(task)
+    setting = check_setting(setting)
     out = out or Path("runs") / "sim_eval" / f"{spec.name}_{setting}"
     console = Console()
-    try:
-        loaded = loader_for_adapter(adapter)(policy, device=device) if adapter else None
-        report = evaluate(
-            loaded, spec.name, setting, episodes, seed, out, policy_label=str(policy), adapter=adapter, horizon=horizon,
-            on_rollout=lambda r: console.print(f"episode {r.episode} seed {r.seed}: {'success' if r.success else 'fail'} ({r.steps} steps)"),
-        )  # fmt: skip
-    except _sim_errors() as e:
-        _fail(str(e))
+    loaded = loader_for_adapter(adapter)(policy, device=device) if adapter else None
+    report = evaluate(
+        loaded, spec.name, setting, episodes, seed, out, policy_label=str(policy), adapter=adapter, horizon=horizon,
+        on_rollout=lambda r: console.print(f"episode {r.episode} seed {r.seed}: {'success' if r.success else 'fail'} ({r.steps} steps)"),
+    )  # fmt: skip
     lo, hi = report.wilson95
     console.print(
         f"[bold]{spec.name} {setting}[/]: success {report.successes}/{report.episodes} = {report.success_rate:.2f} "
@@ -182,7 +146,7 @@ def eval_cmd(
 
 @app.command("render")
 def render_cmd(
-    out: Annotated[Path, typer.Option("--out", "-o", help="PNG to write.")] = Path("docs/sim_tasks.png"),
+    out: Annotated[Path, out_option("PNG to write.")] = Path("docs/sim_tasks.png"),
     seed: SeedOpt = 0,
     camera: Annotated[str, typer.Option("--camera", help="Camera to show.")] = "agentview",
     size: Annotated[int, typer.Option("--size", help="Pixels per view.")] = 256,
@@ -191,8 +155,5 @@ def render_cmd(
     from afp.sim.gallery import task_gallery
     from afp.sim.tasks import TASKS
 
-    try:
-        path = task_gallery(out, list(TASKS), seed=seed, camera=camera, size=size)
-    except _sim_errors() as e:
-        _fail(str(e))
+    path = task_gallery(out, list(TASKS), seed=seed, camera=camera, size=size)
     typer.echo(f"wrote {path}")

@@ -7,26 +7,23 @@ from typing import Annotated
 
 import typer
 
+from afp.cli.options import SeedOpt, out_option
+
 
 def toydata_cmd(
-    out: Annotated[Path, typer.Option("--out", "-o", help="New folder for the dataset.")],
+    out: Annotated[Path, out_option("New folder for the dataset.")],
     episodes: Annotated[int, typer.Option(help="Episodes.")] = 8,
     frames: Annotated[int, typer.Option(help="Frames per episode.")] = 20,
     size: Annotated[int, typer.Option(help="Image size in pixels (square).")] = 64,
     distractor_prob: Annotated[float, typer.Option(help="Probability of a distractor per episode.")] = 0.5,
     masks: Annotated[str, typer.Option(help="Where masks go: feature, store or both.")] = "both",
-    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    seed: SeedOpt = 0,
 ) -> None:
     """A 2-D reaching task seen by a top and a wrist camera, with target+robot relevance masks."""
-    from afp.extras import MissingExtraError
     from afp.toydata import ToySpec, build_toy_dataset, toy_summary
 
     spec = ToySpec(episodes=episodes, frames=frames, size=size, distractor_prob=distractor_prob, seed=seed, masks=masks)
-    try:
-        root = build_toy_dataset(out, spec)
-    except (FileExistsError, ValueError, MissingExtraError) as e:
-        typer.echo(f"error: {e}", err=True)
-        raise typer.Exit(1) from e
+    root = build_toy_dataset(out, spec)
     typer.echo(f"wrote {root}: {toy_summary(spec)}")
 
 

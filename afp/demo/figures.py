@@ -7,6 +7,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from afp.constants import MASK_STORE_DIRNAME, image_feature_key
 from afp.curves import plot_runs, read_jsonl
 from afp.diagnose.overlay import blend, save_grid
 from afp.mask_store import MaskStore
@@ -24,7 +25,7 @@ def _frames(root: Path, episode: int, positions: Sequence[float], cameras: Seque
         i = start + int(round(pos * (stop - start - 1)))
         item = ds[i]
         frame = int(item["frame_index"])
-        out.append((frame, {c: item[f"observation.images.{c}"].permute(1, 2, 0).float().clamp(0, 1).numpy() for c in cameras}))
+        out.append((frame, {c: item[image_feature_key(c)].permute(1, 2, 0).float().clamp(0, 1).numpy() for c in cameras}))
     return out
 
 
@@ -32,7 +33,7 @@ def scenes_figure(heldout: dict[str, Path], cameras: Sequence[str], png: Path) -
     """Held-out ID vs OOD (same seed, so the same layout): camera image and ground-truth mask."""
     rows, labels = [], []
     for setting, root in heldout.items():
-        store = MaskStore(root / "afp_masks")
+        store = MaskStore(root / MASK_STORE_DIRNAME)
         for frame, imgs in _frames(root, 0, (0.0, 0.5), cameras):
             row = []
             for c in cameras:
@@ -45,7 +46,7 @@ def scenes_figure(heldout: dict[str, Path], cameras: Sequence[str], png: Path) -
 
 def masks_figure(train_root: Path, predicted: Path | None, cameras: Sequence[str], png: Path) -> Path:
     """Fine-tuning frames with the ground-truth mask and (when used) the masker's prediction."""
-    truth = MaskStore(train_root / "afp_masks")
+    truth = MaskStore(train_root / MASK_STORE_DIRNAME)
     pred = MaskStore(predicted) if predicted is not None else None
     rows, labels = [], []
     for frame, imgs in _frames(train_root, 0, (0.1, 0.5, 0.9), cameras):

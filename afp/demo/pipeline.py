@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from afp.constants import MASK_STORE_DIRNAME
 from afp.demo.config import DemoConfig
 from afp.demo.stages import StageRunner
 
@@ -94,7 +95,7 @@ def _predict_stage(cfg: DemoConfig, paths: DemoPaths, checkpoint: str) -> dict[s
     from afp.masker.predict import predict_dataset
 
     res = predict_dataset(checkpoint, paths.train_set, out=paths.predicted_masks, overwrite=False)
-    quality = mask_quality(paths.predicted_masks, paths.train_set / "afp_masks")
+    quality = mask_quality(paths.predicted_masks, paths.train_set / MASK_STORE_DIRNAME)
     return {"store": str(paths.predicted_masks), "frames": res.frames, "frames_per_second": res.frames_per_second,
             "quality_vs_ground_truth": quality}
 
@@ -206,7 +207,7 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
                                        lambda: _predict_stage(cfg, paths, masker["train"]["checkpoint"]))
         masks = str(paths.predicted_masks)
     else:
-        masks = str(paths.train_set / "afp_masks")
+        masks = str(paths.train_set / MASK_STORE_DIRNAME)
     runs = {p: runner.run(f"finetune_{p}", f"fine-tune ACT {p} ({cfg.policy.steps} steps)",
                           lambda p=p: _finetune_stage(cfg, paths, p, masks)) for p in POLICIES}
     policies = {p: runs[p]["policy"] for p in POLICIES}

@@ -14,9 +14,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from afp.atomic import atomic_write_text
+from afp.errors import UserError
 
 
-class DemoStateError(RuntimeError):
+class DemoStateError(UserError, RuntimeError):
     """The output folder belongs to another demo configuration."""
 
 

@@ -4,3 +4,9 @@
 against relevance masks with Soft-IoU and EMD (mean and 95% CI per setting), and draws attention/mask
 overlays on the camera images, ID and OOD side by side.
 """
+
+from afp.errors import UserError
+
+
+class DiagnoseError(UserError, ValueError):
+    """A diagnosis request names something that is not there or is given twice; the message says which."""

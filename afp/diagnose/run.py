@@ -17,11 +17,12 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from afp.constants import camera_short_name, mask_feature_key
 from afp.data import MaskedLeRobotDataset, load_metadata
+from afp.diagnose import DiagnoseError
 from afp.diagnose.overlay import attention_to_image, blend, save_grid
 from afp.diagnose.stats import mean_ci
 from afp.grounding import pool_mask_to_grid
-from afp.mask_store import camera_short_name, mask_feature_key
 from afp.metrics import emd, soft_iou
 from afp.plugins import get_adapter
 
@@ -90,6 +91,9 @@ def diagnose(adapter_name: str, policies: dict[str, str], data: dict[str, str], 
              frames: int = 64, seed: int = 0, batch_size: int = 8, n_examples: int = 3,
              log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run every policy on every setting; write ``report.json`` and ``overlays.png`` into ``out``."""
+    missing = [f"{label}={path}" for label, path in policies.items() if not Path(path).expanduser().exists()]
+    if missing:
+        raise DiagnoseError(f"no saved policy at {', '.join(missing)}: --policy takes LABEL=DIR of a saved policy")
     out.mkdir(parents=True, exist_ok=True)
     adapter = get_adapter(adapter_name)
     results: dict[str, dict[str, SettingResult]] = {}

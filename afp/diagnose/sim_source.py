@@ -12,6 +12,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+from afp.diagnose import DiagnoseError
+
 SIM_PREFIX = "sim:"
 DEFAULT_EPISODES, DEFAULT_SIZE, DEFAULT_SEED = 4, 96, 2000
 
@@ -33,15 +35,15 @@ def parse_sim_spec(label: str, value: str) -> SimSource:
     """``sim:lift_cue:4:96:2000`` under label ``ood`` -> SimSource; the label must be a setting."""
     parts = value[len(SIM_PREFIX):].split(":")
     if not parts[0]:
-        raise ValueError(f"--data {label}={value}: name a task, e.g. {label}=sim:lift_cue (see `afp sim tasks`)")
+        raise DiagnoseError(f"--dataset {label}={value}: name a task, e.g. {label}=sim:lift_cue (see `afp sim tasks`)")
     if label not in ("id", "ood"):
-        raise ValueError(f"--data {label}={value}: a sim source needs the label id or ood (the scene setting), got {label!r}")
+        raise DiagnoseError(f"--dataset {label}={value}: a sim source needs the label id or ood (the scene setting), got {label!r}")
     if len(parts) > 4:
-        raise ValueError(f"--data {label}={value}: expected sim:TASK[:EPISODES[:SIZE[:SEED]]]")
+        raise DiagnoseError(f"--dataset {label}={value}: expected sim:TASK[:EPISODES[:SIZE[:SEED]]]")
     try:
         nums = [int(p) for p in parts[1:]]
     except ValueError as e:
-        raise ValueError(f"--data {label}={value}: EPISODES, SIZE and SEED must be integers") from e
+        raise DiagnoseError(f"--dataset {label}={value}: EPISODES, SIZE and SEED must be integers") from e
     defaults = [DEFAULT_EPISODES, DEFAULT_SIZE, DEFAULT_SEED]
     episodes, size, seed = nums + defaults[len(nums):]
     return SimSource(parts[0], label, episodes, size, seed)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 from typing import Sequence
 
 import numpy as np
@@ -29,16 +30,24 @@ def mean_ci(values: Sequence[float], level: float = 0.95) -> dict[str, float]:
 
 
 def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
-    """Wilson score interval for a binomial rate; well behaved at 0 and n successes."""
-    from scipy import stats
+    """Wilson score interval ``(lo, hi)`` for a binomial success rate, the one afp uses everywhere.
 
+    Preferred over the normal approximation because evaluation runs are small (10-50 rollouts) and success
+    rates sit near 0 or 1, where ``p +- z sqrt(p(1-p)/n)`` collapses to zero width. The ends are exact at
+    0 and ``n`` successes (``lo == 0.0``, ``hi == 1.0``). ``n == 0`` raises ``ValueError``: zero trials carry
+    no rate to bound, and a caller that reaches this with none has lost its trials, which NaN would hide.
+    """
     if n <= 0:
-        return float("nan"), float("nan")
+        raise ValueError(f"need at least one trial, got n={n}")
     if not 0 <= successes <= n:
         raise ValueError(f"successes must be in [0, {n}], got {successes}")
-    z = float(stats.norm.ppf(0.5 + level / 2))
+    if not 0 < level < 1:
+        raise ValueError(f"level must be in (0, 1), got {level}")
+    z = NormalDist().inv_cdf(0.5 + level / 2)
     p = successes / n
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact ends: rounding would leave 0.9999...
+    hi = 1.0 if successes == n else min(1.0, centre + half)
+    return lo, hi

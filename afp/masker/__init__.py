@@ -18,7 +18,7 @@ _EXPORTS = {
     "train": "afp.masker.train",
     "load_masker": "afp.masker.checkpoint",
     "save_checkpoint": "afp.masker.checkpoint",
-    "CheckpointError": "afp.masker.checkpoint",
+    "MaskerCheckpointError": "afp.masker.checkpoint",
     "MaskPredictor": "afp.masker.predict",
     "predict_dataset": "afp.masker.predict",
     "write_masks_into_dataset": "afp.masker.predict",

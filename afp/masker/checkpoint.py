@@ -24,6 +24,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from afp.errors import UserError
 from afp.masker.config import MaskerConfig
 
 FORMAT = "afp-masker"
@@ -34,7 +35,7 @@ TRAINER_FILE = "trainer.safetensors"
 TRAINER_META = "trainer.json"
 
 
-class CheckpointError(RuntimeError):
+class MaskerCheckpointError(UserError, RuntimeError):
     """A checkpoint is missing, corrupt, or does not match the model it is loaded into."""
 
 
@@ -48,9 +49,9 @@ def checkpoint_dir(path: str | os.PathLike[str]) -> Path:
         if latest is not None:
             p = latest
     if not (p / MODEL_FILE).is_file():
-        raise CheckpointError(f"{path} is not a masker checkpoint (expected a folder with {MODEL_FILE} and {META_FILE})")
+        raise MaskerCheckpointError(f"{path} is not a masker checkpoint (expected a folder with {MODEL_FILE} and {META_FILE})")
     if not (p / META_FILE).is_file():
-        raise CheckpointError(f"{p} has {MODEL_FILE} but no {META_FILE} beside it: the model config is needed to load it")
+        raise MaskerCheckpointError(f"{p} has {MODEL_FILE} but no {META_FILE} beside it: the model config is needed to load it")
     return p
 
 
@@ -115,11 +116,11 @@ def read_meta(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         meta = json.loads((p / META_FILE).read_text())
     except json.JSONDecodeError as e:
-        raise CheckpointError(f"{p / META_FILE} is not valid JSON: {e}") from e
+        raise MaskerCheckpointError(f"{p / META_FILE} is not valid JSON: {e}") from e
     if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{p / META_FILE} is not an afp masker checkpoint (format={meta.get('format')!r})")
+        raise MaskerCheckpointError(f"{p / META_FILE} is not an afp masker checkpoint (format={meta.get('format')!r})")
     if int(meta.get("version", 0)) > VERSION:
-        raise CheckpointError(f"{p} was written by a newer afp (checkpoint version {meta['version']} > {VERSION})")
+        raise MaskerCheckpointError(f"{p} was written by a newer afp (checkpoint version {meta['version']} > {VERSION})")
     return meta
 
 
@@ -128,7 +129,7 @@ def load_state(path: str | os.PathLike[str]) -> dict[str, torch.Tensor]:
     try:
         return load_file(str(p))
     except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{p} is corrupt or unreadable: {e}") from e
+        raise MaskerCheckpointError(f"{p} is corrupt or unreadable: {e}") from e
 
 
 def load_weights_into(model: torch.nn.Module, state: dict[str, torch.Tensor], where: str) -> None:
@@ -146,7 +147,7 @@ def load_weights_into(model: torch.nn.Module, state: dict[str, torch.Tensor], wh
             parts.append(f"{len(missing)} tensors missing (e.g. {', '.join(missing[:3])})")
         if unexpected:
             parts.append(f"{len(unexpected)} unexpected tensors (e.g. {', '.join(unexpected[:3])})")
-        raise CheckpointError(f"{where} does not match the model built from its config: " + "; ".join(parts))
+        raise MaskerCheckpointError(f"{where} does not match the model built from its config: " + "; ".join(parts))
     model.load_state_dict(state, strict=True)
 
 
@@ -160,7 +161,7 @@ def load_masker(path: str | os.PathLike[str], *, device: str | torch.device = "c
     try:
         cfg = MaskerConfig.model_validate({**meta["model"], "backbone_pretrained": False})
     except (ValidationError, KeyError) as e:
-        raise CheckpointError(f"{checkpoint_dir(path) / META_FILE} has an invalid model config: {e}") from e
+        raise MaskerCheckpointError(f"{checkpoint_dir(path) / META_FILE} has an invalid model config: {e}") from e
     model = AFPMasker(cfg)
     load_weights_into(model, load_state(path), str(checkpoint_dir(path) / MODEL_FILE))
     meta["model"]["backbone_pretrained"] = meta["model"].get("backbone_pretrained", False)
@@ -171,12 +172,12 @@ def load_trainer_state(path: str | os.PathLike[str], optimizer: torch.optim.Opti
     """Restore the optimiser and torch RNG; returns the trainer counters saved with them."""
     p = checkpoint_dir(path)
     if not (p / TRAINER_FILE).is_file() or not (p / TRAINER_META).is_file():
-        raise CheckpointError(f"{p} has no trainer state ({TRAINER_FILE}); it cannot be resumed, only loaded")
+        raise MaskerCheckpointError(f"{p} has no trainer state ({TRAINER_FILE}); it cannot be resumed, only loaded")
     try:
         tensors = load_file(str(p / TRAINER_FILE))
         tmeta = json.loads((p / TRAINER_META).read_text())
     except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{p} trainer state is corrupt: {e}") from e
+        raise MaskerCheckpointError(f"{p} trainer state is corrupt: {e}") from e
     state: dict[int, dict[str, Any]] = {}
     for key, v in tensors.items():
         if key.startswith("optim."):
@@ -188,11 +189,11 @@ def load_trainer_state(path: str | os.PathLike[str], optimizer: torch.optim.Opti
     if len(groups) != len(optimizer.param_groups) or any(
         len(g["params"]) != len(o["params"]) for g, o in zip(groups, optimizer.param_groups)
     ):
-        raise CheckpointError(f"{p}: optimiser parameter groups do not match this model")
+        raise MaskerCheckpointError(f"{p}: optimiser parameter groups do not match this model")
     try:
         optimizer.load_state_dict({"state": state, "param_groups": groups})
     except (ValueError, KeyError, RuntimeError) as e:
-        raise CheckpointError(f"{p}: optimiser state does not fit this model: {e}") from e
+        raise MaskerCheckpointError(f"{p}: optimiser state does not fit this model: {e}") from e
     if "rng.torch" in tensors:
         torch.set_rng_state(tensors["rng.torch"])
     return {k: v for k, v in tmeta.items() if k not in ("param_groups", "scalars")}

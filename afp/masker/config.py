@@ -16,15 +16,12 @@ import json
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from afp.config import ConfigError, deep_merge, format_validation_error, parse_set, read_yaml_mapping
 
 TextEncoderName = Literal["minilm", "clip", "hashing"]
 SourceKind = Literal["auto", "paper", "lerobot"]
-
-
-class ConfigError(ValueError):
-    """A config file or override is malformed; the message lists every problem."""
 
 
 class MaskerConfig(BaseModel):
@@ -168,57 +165,14 @@ class TrainConfig(BaseModel):
         return data
 
 
-def _parse_value(text: str) -> Any:
-    """``--set`` values are YAML scalars/lists: ``3``, ``1e-4``, ``true``, ``[18, 30]``, ``null``."""
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError:
-        return text
-
-
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Apply ``a.b.c=value`` overrides to a nested dict (returns a new dict)."""
-    out = json.loads(json.dumps(data))
-    for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set expects key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        parts = [p for p in key.strip().split(".") if p]
-        if not parts:
-            raise ConfigError(f"--set has an empty key in {item!r}")
-        node = out
-        for p in parts[:-1]:
-            nxt = node.setdefault(p, {})
-            if not isinstance(nxt, dict):
-                raise ConfigError(f"--set {key}: {p!r} is not a section")
-            node = nxt
-        node[parts[-1]] = _parse_value(value)
-    return out
-
-
-def format_validation_error(err: ValidationError) -> str:
-    """One line per bad field: ``model.d_model: Input should be ...``."""
-    lines = []
-    for e in err.errors():
-        loc = ".".join(str(p) for p in e["loc"]) or "(config)"
-        lines.append(f"  {loc}: {e['msg']}")
-    return "\n".join(lines)
+    """Apply ``a.b.c=value`` overrides to a nested dict (returns a new dict; the same rules as ``afp finetune --set``)."""
+    return deep_merge(json.loads(json.dumps(data)), parse_set(overrides))
 
 
 def load_train_config(path: str | Path | None = None, overrides: list[str] | None = None, **fields: Any) -> TrainConfig:
     """Build a :class:`TrainConfig` from an optional YAML file, keyword fields and ``--set`` overrides."""
-    data: dict[str, Any] = {}
-    if path is not None:
-        p = Path(path)
-        if not p.exists():
-            raise ConfigError(f"config file {p} does not exist")
-        try:
-            loaded = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{p} is not valid YAML: {e}") from e
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"{p} must hold a mapping of config fields, got {type(loaded).__name__}")
-        data = loaded
+    data: dict[str, Any] = read_yaml_mapping(path) if path is not None else {}
     for k, v in fields.items():
         if v is None:
             continue
@@ -230,4 +184,4 @@ def load_train_config(path: str | Path | None = None, overrides: list[str] | Non
     try:
         return TrainConfig.model_validate(data)
     except ValidationError as e:
-        raise ConfigError("invalid masker training config:\n" + format_validation_error(e)) from e
+        raise ConfigError(format_validation_error(e, "invalid masker training config:")) from e

@@ -12,8 +12,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from afp.mask_store import MaskStore, camera_short_name
-from afp.masker.sources import episode_bounds, open_lerobot
+from afp.constants import camera_short_name
+from afp.mask_store import MaskStore
+from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot
 
 TINT = np.array([0, 230, 255], np.float32)
 
@@ -47,12 +48,12 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
     ds = open_lerobot(dataset_root, repo_id)
     bounds = {b[0]: b for b in episode_bounds(ds)}
     if episode not in bounds:
-        raise ValueError(f"episode {episode} is not in {dataset_root} (episodes 0..{len(bounds) - 1})")
+        raise DataSourceError(f"episode {episode} is not in {dataset_root} (episodes 0..{len(bounds) - 1})")
     masks = store.read_episode(episode)
     _, start, stop, _ = bounds[episode]
     cams = [k for k in ds.meta.camera_keys if camera_short_name(k) in masks]
     if not cams:
-        raise ValueError(f"store {store_path} has no masks for the cameras of {dataset_root}")
+        raise DataSourceError(f"store {store_path} has no masks for the cameras of {dataset_root}")
     length = stop - start
     pick = sorted({round(i * (length - 1) / max(n - 1, 1)) for i in range(min(n, length))})
     items = {i: ds[start + i] for i in range(length)} if gif else {i: ds[start + i] for i in pick}

@@ -16,10 +16,12 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from afp.mask_store import MaskStore, camera_short_name, mask_feature_key
-from afp.masker.checkpoint import load_masker
+from afp.constants import MASK_STORE_DIRNAME, camera_short_name, is_mask_key, mask_feature_key
+from afp.errors import OutputExistsError
+from afp.mask_store import MaskStore
+from afp.masker.checkpoint import MaskerCheckpointError, load_masker
 from afp.masker.data import resize_short_side, window_indices
-from afp.masker.sources import episode_bounds, open_lerobot
+from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot
 from afp.masker.text import CachedTextEncoder, build_text_encoder
 
 
@@ -50,7 +52,7 @@ class MaskPredictor:
         name = text_encoder or cfg.text_encoder
         self.text = CachedTextEncoder(build_text_encoder(name))
         if self.text.dim != cfg.text_dim:
-            raise ValueError(f"text encoder {name!r} gives {self.text.dim}-d embeddings; the checkpoint expects {cfg.text_dim}")
+            raise MaskerCheckpointError(f"text encoder {name!r} gives {self.text.dim}-d embeddings; the checkpoint expects {cfg.text_dim}")
         self.default_prompt = cfg.default_prompt
 
     @torch.no_grad()
@@ -99,18 +101,18 @@ def predict_dataset(checkpoint: str | Path, dataset_root: str | Path, out: str |
         wanted = {camera_short_name(c) for c in cameras}
         unknown = wanted - {camera_short_name(k) for k in keys}
         if unknown:
-            raise ValueError(f"unknown cameras {sorted(unknown)}; the dataset has {sorted(camera_short_name(k) for k in keys)}")
+            raise DataSourceError(f"unknown cameras {sorted(unknown)}; the dataset has {sorted(camera_short_name(k) for k in keys)}")
         keys = [k for k in keys if camera_short_name(k) in wanted]
     if not keys:
-        raise ValueError(f"{dataset_root} has no camera features (observation.images.*)")
+        raise DataSourceError(f"{dataset_root} has no camera features (observation.images.*)")
     bounds = episode_bounds(ds)
     if episodes is not None:
         have = {b[0] for b in bounds}
         missing = sorted(set(episodes) - have)
         if missing:
-            raise ValueError(f"episodes {missing} are not in {dataset_root} (it has {len(have)} episodes)")
+            raise DataSourceError(f"episodes {missing} are not in {dataset_root} (it has {len(have)} episodes)")
         bounds = [b for b in bounds if b[0] in set(episodes)]
-    store_path = Path(out) if out else Path(dataset_root) / "afp_masks"
+    store_path = Path(out) if out else Path(dataset_root) / MASK_STORE_DIRNAME
     predictor = MaskPredictor(checkpoint, device=device, short_side=short_side, batch_size=batch_size)
     store = MaskStore(store_path, create=True)
     store.set_meta(model=str(Path(checkpoint).resolve()), text_encoder=predictor.text.name,
@@ -154,21 +156,20 @@ def write_masks_into_dataset(dataset_root: str | Path, store_path: str | Path, o
     so the copy is an ordinary v3 dataset. Mask features are float32 ``(1, H, W)`` at the store's size.
     """
     import numpy as np
-    from rich.progress import Progress
-
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from rich.progress import Progress
 
     src = open_lerobot(dataset_root, repo_id)
     store = MaskStore(store_path)
     out_root = Path(out_root)
     if out_root.exists():
-        raise FileExistsError(f"{out_root} already exists; choose a new folder for the dataset copy")
+        raise OutputExistsError(f"{out_root} already exists; choose a new folder for the dataset copy")
     skip = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
     feats = {k: dict(v) for k, v in src.meta.features.items() if k not in skip}
     cams = {camera_short_name(k): k for k in src.meta.camera_keys}
     for cam, (h, w) in store.cameras.items():
         if cam not in cams:
-            raise ValueError(f"mask store camera {cam!r} is not a camera of {dataset_root} ({sorted(cams)})")
+            raise DataSourceError(f"mask store camera {cam!r} is not a camera of {dataset_root} ({sorted(cams)})")
         feats[mask_feature_key(cam)] = {"dtype": "float32", "shape": (1, h, w), "names": None}
     for v in feats.values():
         v["shape"] = tuple(v["shape"])
@@ -177,7 +178,7 @@ def write_masks_into_dataset(dataset_root: str | Path, store_path: str | Path, o
     bounds = episode_bounds(src)
     for ep, _, _, _ in bounds:
         if not store.has_episode(ep):
-            raise ValueError(f"mask store {store_path} has no masks for episode {ep}; run afp masks predict first")
+            raise DataSourceError(f"mask store {store_path} has no masks for episode {ep}; run afp masks predict first")
     with Progress(disable=not progress) as prog:
         task = prog.add_task("copy dataset with masks", total=sum(b[2] - b[1] for b in bounds))
         for ep, start, stop, task_text in bounds:
@@ -185,8 +186,8 @@ def write_masks_into_dataset(dataset_root: str | Path, store_path: str | Path, o
                 item = src[i]
                 frame: dict = {"task": item.get("task", task_text)}
                 for k, spec in feats.items():
-                    if k.startswith("observation.afp_mask."):
-                        frame[k] = store.get(ep, i - start, k.rsplit(".", 1)[-1]).numpy().astype(np.float32)[None]
+                    if is_mask_key(k):
+                        frame[k] = store.get(ep, i - start, camera_short_name(k)).numpy().astype(np.float32)[None]
                     elif spec["dtype"] in ("image", "video"):
                         img = item[k]
                         frame[k] = (img.permute(1, 2, 0).clamp(0, 1) * 255).round().to(torch.uint8).numpy()

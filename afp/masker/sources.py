@@ -22,13 +22,15 @@ from typing import Callable
 import numpy as np
 import torch
 
-from afp.mask_store import MaskStore, camera_short_name, mask_feature_key
+from afp.constants import MASK_STORE_DIRNAME, camera_short_name, mask_feature_key
+from afp.errors import UserError
+from afp.mask_store import MaskStore
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 TASK_FILE = "task_description.txt"
 
 
-class DataSourceError(ValueError):
+class DataSourceError(UserError, ValueError):
     """A dataset folder does not look like any supported source, or is inconsistent."""
 
 
@@ -195,7 +197,7 @@ def read_lerobot(root: str | Path, *, repo_id: str | None = None, mask_store: st
         if unknown:
             raise DataSourceError(f"{root}: unknown cameras {unknown}; the dataset has {sorted(short)}")
         short = {camera_short_name(c): short[camera_short_name(c)] for c in cameras}
-    store_path = Path(mask_store) if mask_store else Path(root) / "afp_masks"
+    store_path = Path(mask_store) if mask_store else Path(root) / MASK_STORE_DIRNAME
     store = MaskStore(store_path) if (store_path / "index.json").is_file() else None
     if mask_store and store is None:
         raise DataSourceError(f"mask store {mask_store} not found (no index.json)")

@@ -82,7 +82,8 @@ def write_lerobot(root: str | Path, *, episodes: int = 2, n_frames: int = 6, siz
     """
     import torch
 
-    from afp.mask_store import MaskStore, mask_feature_key
+    from afp.constants import MASK_STORE_DIRNAME, image_feature_key, mask_feature_key
+    from afp.mask_store import MaskStore
     from afp.masker.sources import _quiet_lerobot
 
     _quiet_lerobot()
@@ -91,7 +92,7 @@ def write_lerobot(root: str | Path, *, episodes: int = 2, n_frames: int = 6, siz
     if masks not in ("feature", "store", "none"):
         raise ValueError(f"masks must be 'feature', 'store' or 'none', got {masks!r}")
     h, w = size
-    feats = {f"observation.images.{c}": {"dtype": "video" if video else "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
+    feats = {image_feature_key(c): {"dtype": "video" if video else "image", "shape": (h, w, 3), "names": ["height", "width", "channels"]}
              for c in cameras}
     if masks == "feature":
         feats.update({mask_feature_key(c): {"dtype": "float32", "shape": (1, h, w), "names": None} for c in cameras})
@@ -109,7 +110,7 @@ def write_lerobot(root: str | Path, *, episodes: int = 2, n_frames: int = 6, siz
             frame = {"observation.state": np.zeros(2, np.float32), "action": np.full(2, math.sin(t), np.float32),
                      "task": text}
             for c, (fr, mk, _) in per_cam.items():
-                frame[f"observation.images.{c}"] = fr[t]
+                frame[image_feature_key(c)] = fr[t]
                 if masks == "feature":
                     frame[mask_feature_key(c)] = mk[t][None]
             ds.add_frame(frame)
@@ -117,7 +118,7 @@ def write_lerobot(root: str | Path, *, episodes: int = 2, n_frames: int = 6, siz
         store_masks[e] = {c: mk for c, (_, mk, _) in per_cam.items()}
     ds.finalize()
     if masks == "store":
-        store = MaskStore(root / "afp_masks", create=True)
+        store = MaskStore(root / MASK_STORE_DIRNAME, create=True)
         for e, cams in store_masks.items():
             store.write_episode(e, {c: torch.from_numpy(m) for c, m in cams.items()})
     return root

@@ -24,8 +24,16 @@ from typing import Any, Callable, Iterable, Iterator
 import torch
 import yaml
 
-from afp.masker.checkpoint import CheckpointError, latest_checkpoint, load_trainer_state, load_weights_into, load_state, read_meta, save_checkpoint
-from afp.masker.config import MaskerConfig, TrainConfig
+from afp.masker.checkpoint import (
+    MaskerCheckpointError,
+    latest_checkpoint,
+    load_state,
+    load_trainer_state,
+    load_weights_into,
+    read_meta,
+    save_checkpoint,
+)
+from afp.masker.config import ConfigError, MaskerConfig, TrainConfig
 from afp.masker.data import TrainClips, ValWindows, collate, split_episodes
 from afp.masker.losses import masker_loss
 from afp.masker.model import AFPMasker, count_parameters
@@ -52,7 +60,7 @@ class TrainResult:
 def build_model(cfg: MaskerConfig, text_dim: int) -> tuple[AFPMasker, MaskerConfig]:
     """The model for ``cfg`` with ``text_dim`` filled in (an explicit, different ``text_dim`` is an error)."""
     if cfg.text_dim is not None and cfg.text_dim != text_dim:
-        raise ValueError(f"model.text_dim={cfg.text_dim} but text encoder {cfg.text_encoder!r} gives {text_dim}-d embeddings")
+        raise ConfigError(f"model.text_dim={cfg.text_dim} but text encoder {cfg.text_encoder!r} gives {text_dim}-d embeddings")
     cfg = cfg.model_copy(update={"text_dim": text_dim})
     return AFPMasker(cfg), cfg
 
@@ -233,12 +241,12 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
     if resume:
         ckpt = latest_checkpoint(run)
         if ckpt is None:
-            raise CheckpointError(f"--resume: {run} has no checkpoints to resume from")
+            raise MaskerCheckpointError(f"--resume: {run} has no checkpoints to resume from")
         meta = read_meta(ckpt)
         saved = MaskerConfig.model_validate(meta["model"]).model_dump(exclude={"backbone_pretrained"})
         if saved != mcfg.model_dump(exclude={"backbone_pretrained"}):
             diff = {k: (saved[k], v) for k, v in mcfg.model_dump(exclude={"backbone_pretrained"}).items() if saved.get(k) != v}
-            raise CheckpointError(f"--resume: model config differs from checkpoint {ckpt} (checkpoint, now): {diff}")
+            raise MaskerCheckpointError(f"--resume: model config differs from checkpoint {ckpt} (checkpoint, now): {diff}")
         load_weights_into(model, load_state(ckpt), str(ckpt))
         st = load_trainer_state(ckpt, optim)
         epoch, batch_pos, step = int(st["epoch"]), int(st["batch"]), int(st["step"])

@@ -12,6 +12,7 @@ import logging
 import os
 from types import ModuleType
 
+from afp.errors import UserError
 from afp.extras import MissingExtraError, require_package
 
 SUPPORTED_BACKENDS = ("egl", "osmesa", "glfw")
@@ -23,7 +24,7 @@ HOW_TO_FIX = (
 )
 
 
-class RenderingUnavailableError(RuntimeError):
+class RenderingUnavailableError(UserError, RuntimeError):
     """No offscreen OpenGL context could be made; the message says how to fix it."""
 
 

@@ -26,13 +26,15 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from afp.constants import MASK_STORE_DIRNAME, image_feature_key
+from afp.errors import UserError
 from afp.sim.scene import check_setting
 from afp.sim.tasks import CONTROL_FREQ, TaskSpec, get_task
 
 CACHE_VERSION = 1
 
 
-class CollectError(RuntimeError):
+class CollectError(UserError, RuntimeError):
     """A user-facing problem with a collect request (bad output folder, mismatched cache, ...)."""
 
 
@@ -75,7 +77,7 @@ def features_for(cameras: Sequence[str], size: int) -> dict:
     from afp.sim.episode import ACTION_NAMES, STATE_NAMES
 
     feats = {
-        f"observation.images.{c}": {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
+        image_feature_key(c): {"dtype": "image", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
         for c in cameras
     }
     feats["observation.state"] = {"dtype": "float32", "shape": (len(STATE_NAMES),), "names": list(STATE_NAMES)}
@@ -242,7 +244,7 @@ def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: li
             data = np.load(_cache_paths(cache, seed)[0])
             n = len(data["actions"])
             for t in range(n):
-                frame = {f"observation.images.{c}": data[f"rgb__{c}"][t] for c in config.cameras}
+                frame = {image_feature_key(c): data[f"rgb__{c}"][t] for c in config.cameras}
                 frame["observation.state"] = data["robot_states"][t].astype(np.float32)
                 frame["action"] = data["actions"][t].astype(np.float32)
                 frame["task"] = task.instruction
@@ -255,7 +257,7 @@ def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: li
     images = out / "images"  # LeRobot's scratch folder for PNGs; empty once the episodes are saved
     if images.is_dir() and not any(p.is_file() for p in images.rglob("*")):
         shutil.rmtree(images)
-    store = MaskStore(out / "afp_masks", create=True)
+    store = MaskStore(out / MASK_STORE_DIRNAME, create=True)
     import torch
 
     for ep, masks in enumerate(masks_per_episode):

@@ -31,7 +31,6 @@ from afp.sim.scene import (
     texture_library,
 )
 
-
 MODEL_BUILD_SEED = 12345  # the generator robosuite's model building draws from (object sizes): fixed for every scene
 
 

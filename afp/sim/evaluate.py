@@ -17,14 +17,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from afp.constants import IMAGE_PREFIX
+from afp.diagnose.stats import wilson_interval
+from afp.errors import UserError
 from afp.sim.scene import check_setting
-from afp.sim.stats import wilson_interval
 from afp.sim.tasks import get_task
 
-IMAGE_PREFIX = "observation.images."
 
-
-class EvalError(RuntimeError):
+class EvalError(UserError, RuntimeError):
     """A user-facing problem with an evaluation request."""
 
 

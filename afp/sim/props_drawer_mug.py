@@ -24,6 +24,7 @@ robosuite is imported inside functions only.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
 
 from afp.sim.backend import import_robosuite

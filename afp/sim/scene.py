@@ -18,6 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
+from afp.errors import UserError
+
 DISTRACTOR_PREFIX = "distractor"
 
 # Standalone mesh objects shipped with robosuite (class names in robosuite.models.objects).
@@ -35,10 +37,14 @@ DISTRACTOR_CLASSES: tuple[str, ...] = (
 SETTINGS = ("id", "ood")
 
 
+class UnknownSettingError(UserError, ValueError):
+    """A scene setting other than ``id`` or ``ood``."""
+
+
 def check_setting(setting: str) -> str:
     s = str(setting).lower()
     if s not in SETTINGS:
-        raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+        raise UnknownSettingError(f"setting must be one of {SETTINGS}, got {setting!r}")
     return s
 
 

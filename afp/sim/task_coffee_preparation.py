@@ -106,7 +106,14 @@ def coffee_preparation_class() -> type:
 
     from afp.sim.envs import COFFEE, robot_on_table, table_top_class, uniform_sampler
     from afp.sim.experts import Sim
-    from afp.sim.props_drawer_mug import DRAWER, MUG_VARIANTS, cabinet_point, drawer_cabinet_object, drawer_opening, mug_object
+    from afp.sim.props_drawer_mug import (
+        DRAWER,
+        MUG_VARIANTS,
+        cabinet_point,
+        drawer_cabinet_object,
+        drawer_opening,
+        mug_object,
+    )
 
     mug_variant = next(v for v in MUG_VARIANTS if v.name == MUG_VARIANT)
     o = _station_offsets()

@@ -28,7 +28,6 @@ import numpy as np
 
 from afp.sim.taskspec import PANDA_START_YAW, TaskSpec, base_kwargs
 
-
 # Geometry (metres; half sizes unless named otherwise), in each object's own frame.
 KITCHEN = {
     "stove_half": (0.09, 0.09, 0.01),  # the plate

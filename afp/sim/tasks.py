@@ -13,6 +13,7 @@ from importlib import resources
 
 import numpy as np
 
+from afp.errors import UserError
 from afp.sim.taskspec import CONTROL_FREQ, DEFAULT_CAMERAS, PANDA_START_YAW, TaskSpec, base_kwargs  # noqa: F401 (re-exported)
 
 # -- environments --------------------------------------------------------------------------------------
@@ -273,7 +274,8 @@ TASKS: dict[str, TaskSpec] = {
 
 
 # Tasks that live in their own modules (one module per scene family): each exports ``TASK`` (a TaskSpec)
-# or ``TASKS_DEFINED`` (a tuple of them). Importing them must not import robosuite.
+# or ``TASKS_DEFINED`` (a tuple of them). Importing them must not import robosuite. Every module listed
+# must import: a missing or broken one is an error at import time, never a task silently left out.
 TASK_MODULES: tuple[str, ...] = (
     "afp.sim.task_lift_cue",
     "afp.sim.task_threading",
@@ -287,12 +289,7 @@ def _register_task_modules() -> None:
     from importlib import import_module
 
     for module_name in TASK_MODULES:
-        try:
-            module = import_module(module_name)
-        except ModuleNotFoundError as e:
-            if e.name == module_name:  # not written yet
-                continue
-            raise
+        module = import_module(module_name)
         specs = getattr(module, "TASKS_DEFINED", None) or (module.TASK,)
         for spec in specs:
             if spec.name in TASKS:
@@ -303,7 +300,9 @@ def _register_task_modules() -> None:
 _register_task_modules()
 
 
-class UnknownTaskError(KeyError):
+class UnknownTaskError(UserError, KeyError):
+    """No task of that name; the message lists the known ones."""
+
     def __str__(self) -> str:
         return str(self.args[0])
 

@@ -153,10 +153,10 @@ def test_cli_user_errors_exit_cleanly(frames_dir: Path, tmp_path: Path) -> None:
 
     runner = CliRunner()
     r = runner.invoke(app, ["annotate", str(tmp_path / "missing")])
-    assert r.exit_code == 1 and "does not exist" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "does not exist" in r.output and "Traceback" not in r.output
     r = runner.invoke(app, ["annotate", str(frames_dir), "--segmenter", "sam9"])
     assert r.exit_code == 2 and "unknown segmenter" in r.output
     r = runner.invoke(app, ["annotate", str(frames_dir), "--segmenter", "sam2"])
-    assert r.exit_code == 1 and "--sam2-checkpoint" in r.output
+    assert r.exit_code == 2 and "--sam2-checkpoint" in r.output
     r = runner.invoke(app, ["annotate", str(frames_dir), "--port", "70000"])
-    assert r.exit_code == 1 and "--port" in r.output
+    assert r.exit_code == 2 and "--port" in r.output

@@ -116,15 +116,15 @@ def test_cli_errors_are_clear(toy_dataset, tmp_path):
     r = runner.invoke(app, ["finetune", "--adapter", "nope", "--dataset", str(toy_dataset), "-o", str(tmp_path / "x")])
     assert r.exit_code == 2 and "unknown adapter" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(toy_dataset), "--set", "afp.mode=up"])
-    assert r.exit_code == 1 and "afp.mode" in r.output
+    assert r.exit_code == 2 and "afp.mode" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(tmp_path / "missing")])
-    assert r.exit_code == 1 and "not found" in r.output
+    assert r.exit_code == 2 and "not found" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(toy_dataset), "-o", str(tmp_path / "y"),
                             "--resume", *sum([["--set", s] for s in TINY_ACT], [])])
-    assert r.exit_code == 1 and "no checkpoint" in r.output
+    assert r.exit_code == 2 and "no checkpoint" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(toy_dataset), "-o", str(tmp_path / "z"),
                             "--masks", str(tmp_path / "nostore"), *sum([["--set", s] for s in TINY_ACT], [])])
-    assert r.exit_code == 1 and "not a mask store" in r.output
+    assert r.exit_code == 2 and "not a mask store" in r.output
 
 
 def test_cli_end_to_end_with_mask_features(toy_dataset, tmp_path):

@@ -67,14 +67,14 @@ def test_rerun_resumes_every_finished_stage(quick_demo):
 def test_another_config_in_the_same_folder_is_refused(quick_demo):
     out, _ = quick_demo
     r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out), "--set", "policy.lam=3"])
-    assert r.exit_code == 1 and "another configuration" in r.output and "--fresh" in r.output
+    assert r.exit_code == 2 and "another configuration" in r.output and "--fresh" in r.output
 
 
 def test_bad_options_are_named(tmp_path):
     r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(tmp_path / "x"), "--masks", "sam"])
     assert r.exit_code == 2 and "--masks" in r.output
     r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(tmp_path / "x"), "--set", "policy.stepz=3"])
-    assert r.exit_code == 1 and "stepz" in r.output
+    assert r.exit_code == 2 and "stepz" in r.output
 
 
 def test_verdicts_follow_the_intervals():

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from afp.masker.checkpoint import CheckpointError, load_masker, load_state, save_checkpoint
+from afp.masker.checkpoint import MaskerCheckpointError, load_masker, load_state, save_checkpoint
 from afp.masker.config import load_train_config, preset
 from afp.masker.model import AFPMasker
 from afp.masker.train import train
@@ -38,7 +38,7 @@ def test_corrupt_weights_are_refused(tmp_path: Path):
     _, path = _saved(tmp_path)
     data = (path / "model.safetensors").read_bytes()
     (path / "model.safetensors").write_bytes(data[: len(data) // 2])
-    with pytest.raises(CheckpointError, match="corrupt or unreadable"):
+    with pytest.raises(MaskerCheckpointError, match="corrupt or unreadable"):
         load_masker(path)
 
 
@@ -48,22 +48,22 @@ def test_mismatched_config_is_refused(tmp_path: Path):
     meta["model"]["d_model"] = 32
     meta["model"]["gn_groups"] = 8
     (path / "masker.json").write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="does not match the model built from its config: .*shape mismatches"):
+    with pytest.raises(MaskerCheckpointError, match="does not match the model built from its config: .*shape mismatches"):
         load_masker(path)
 
 
 def test_missing_config_and_foreign_files_are_refused(tmp_path: Path):
     _, path = _saved(tmp_path)
     (path / "masker.json").unlink()
-    with pytest.raises(CheckpointError, match="no masker.json beside it"):
+    with pytest.raises(MaskerCheckpointError, match="no masker.json beside it"):
         load_masker(path)
-    with pytest.raises(CheckpointError, match="not a masker checkpoint"):
+    with pytest.raises(MaskerCheckpointError, match="not a masker checkpoint"):
         load_masker(tmp_path / "nothing_here")
     other = tmp_path / "other"
     other.mkdir()
     (other / "model.safetensors").write_bytes(b"")
     (other / "masker.json").write_text(json.dumps({"format": "something-else"}))
-    with pytest.raises(CheckpointError, match="not an afp masker checkpoint"):
+    with pytest.raises(MaskerCheckpointError, match="not an afp masker checkpoint"):
         load_masker(other)
 
 
@@ -97,7 +97,7 @@ def test_resume_with_a_different_model_is_refused(tmp_path: Path, paper_root: Pa
     train(_cfg(paper_root, tmp_path / "run", 1))
     cfg = _cfg(paper_root, tmp_path / "run", 2)
     cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"n_points": 3})})
-    with pytest.raises(CheckpointError, match="model config differs"):
+    with pytest.raises(MaskerCheckpointError, match="model config differs"):
         train(cfg, resume=True)
-    with pytest.raises(CheckpointError, match="no checkpoints to resume from"):
+    with pytest.raises(MaskerCheckpointError, match="no checkpoints to resume from"):
         train(_cfg(paper_root, tmp_path / "fresh", 1), resume=True)

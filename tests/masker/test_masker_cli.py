@@ -103,16 +103,16 @@ class _Flat:
         self.output = " ".join(res.output.split())
 
 
-def test_user_errors_exit_1_without_traceback(tmp_path: Path, paper_root: Path):
+def test_user_errors_exit_2_without_traceback(tmp_path: Path, paper_root: Path):
     res = _Flat(runner.invoke(masker_app, ["train", "--out", str(tmp_path / "r")]))
-    assert res.exit_code == 1 and "no training data" in res.output
+    assert res.exit_code == 2 and "no training data" in res.output
     res = _Flat(_train(paper_root, tmp_path / "r2", "--set", "model.d_model=60"))
-    assert res.exit_code == 1 and "model" in res.output and "divisible" in res.output
+    assert res.exit_code == 2 and "model" in res.output and "divisible" in res.output
     res = _Flat(_train(tmp_path / "missing", tmp_path / "r3"))
-    assert res.exit_code == 1 and "not a folder" in res.output
+    assert res.exit_code == 2 and "not a folder" in res.output
     res = _Flat(runner.invoke(masker_app, ["train", "--data", str(paper_root), "--out", str(tmp_path / "r4"), "--resume",
                                            "--set", "preset=small", "--set", "model.text_encoder=hashing"]))
-    assert res.exit_code == 1 and "no checkpoints to resume from" in res.output
+    assert res.exit_code == 2 and "no checkpoints to resume from" in res.output
     res = _Flat(runner.invoke(masks_app, ["predict", "--model", str(tmp_path / "nope"), "--dataset", str(paper_root)]))
-    assert res.exit_code == 1 and "not a LeRobot v3 dataset" in res.output
+    assert res.exit_code == 2 and "not a LeRobot v3 dataset" in res.output
     assert isinstance(res.exception, SystemExit)  # a clean exit, not an escaped exception

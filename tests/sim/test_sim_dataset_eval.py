@@ -146,9 +146,9 @@ def test_eval_runs_a_saved_lerobot_policy(tiny_act, tmp_path):
 
 def test_eval_names_bad_inputs(tmp_path):
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "lift"])
-    assert r.exit_code == 1 and "not a saved LeRobot policy" in r.output
+    assert r.exit_code == 2 and "not a saved LeRobot policy" in r.output
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "lift", "--adapter", "nope"])
-    assert r.exit_code == 1 and "no evaluation loader" in r.output
+    assert r.exit_code == 2 and "no evaluation loader" in r.output
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "juggle"])
     assert r.exit_code == 2 and "unknown task" in r.output
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from afp.diagnose.stats import wilson_interval
 from afp.sim.episode import make_env
 from afp.sim.render import SceneRenderer
 from afp.sim.scene import DISTRACTOR_CLASSES, check_setting, plan_distractors
-from afp.sim.stats import wilson_interval
 from afp.sim.tasks import get_task
 
 
