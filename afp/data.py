@@ -18,8 +18,6 @@ from afp.errors import UserError
 from afp.extras import require_package
 from afp.mask_store import MaskStore, MaskStoreError
 
-DEFAULT_STORE_DIRNAME = MASK_STORE_DIRNAME  # kept for callers of the old name
-
 
 class DatasetError(UserError, RuntimeError):
     """The dataset (or its masks) cannot be used as asked; the message says why."""
@@ -60,8 +58,8 @@ def resolve_mask_source(dataset: str, masks: str | None, cameras: Sequence[str],
         return None
     if masks in (None, "auto"):
         root = Path(dataset)
-        if (root / DEFAULT_STORE_DIRNAME / "index.json").exists():
-            masks = str(root / DEFAULT_STORE_DIRNAME)
+        if (root / MASK_STORE_DIRNAME / "index.json").exists():
+            masks = str(root / MASK_STORE_DIRNAME)
         elif has_features:
             return "feature"
         else:
@@ -108,7 +106,7 @@ class MaskedLeRobotDataset(Dataset):
         self.source = resolve_mask_source(dataset, masks, cameras, self.base.meta.features)
         if self.source is None and require_masks:
             raise DatasetError(
-                f"AFP needs relevance masks but dataset {dataset!r} has neither an '{DEFAULT_STORE_DIRNAME}' store "
+                f"AFP needs relevance masks but dataset {dataset!r} has neither an '{MASK_STORE_DIRNAME}' store "
                 f"nor mask features for cameras {self.cameras}. Give --masks STORE (e.g. from `afp masks predict`), "
                 "or train without AFP (--set afp.mode=off)."
             )

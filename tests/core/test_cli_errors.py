@@ -166,3 +166,30 @@ def test_key_builders():
     assert image_feature_key("observation.images.wrist") == "observation.images.wrist"
     assert camera_short_name("observation.images.robot0_eye_in_hand") == "robot0_eye_in_hand"
     assert is_mask_key("observation.afp_mask.top") and not is_mask_key("observation.images.top")
+
+
+# Error classes whose modules another engineer owns; they join UserError there (afp.cli.errors still maps them).
+_NOT_YET_USER_ERRORS = {"afp/checkpoint.py:CheckpointError", "afp/mask_store.py:MaskStoreError",
+                        "afp/trainer.py:TrainingError"}
+
+
+def test_every_error_class_derives_from_user_error():
+    """Every ``class ...Error`` in afp has UserError (or another afp error) among its bases, and no name repeats."""
+    classes: dict[str, tuple[str, list[str]]] = {}
+    for path in sorted((ROOT / "afp").rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and node.name.endswith(("Error", "Refused")):
+                assert node.name not in classes, f"{node.name} defined in {classes[node.name][0]} and {rel}"
+                bases = [b.id if isinstance(b, ast.Name) else ast.unparse(b) for b in node.bases]
+                classes[node.name] = (rel, bases)
+    good = {"UserError", "AfpError"}
+    changed = True
+    while changed:
+        changed = False
+        for name, (_, bases) in classes.items():
+            if name not in good and good & set(bases):
+                good.add(name)
+                changed = True
+    bad = sorted(f"{rel}:{name}" for name, (rel, _) in classes.items() if name not in good)
+    assert set(bad) <= _NOT_YET_USER_ERRORS, bad
