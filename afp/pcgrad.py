@@ -5,17 +5,32 @@ conflicts with the action gradient (``g_afp . g_act < 0``):
 
     g_afp <- g_afp - (g_afp . g_act / |g_act|^2) g_act ;   grad = g_act + lam * g_afp
 
-The result is *accumulated* into ``p.grad`` exactly like ``backward()``, so the user keeps their
-optimiser, scheduler, clipping and AMP scaler. Under ``torch.distributed`` both gradients are averaged
-across ranks before the projection, so every rank takes the same decision on the global batch (wrap a
-DDP model's forward in ``ddp.no_sync()``: afp does the gradient reduction itself).
+Because the result is linear in the two gradients it is always ``c_act * g_act + c_afp * g_afp``, and the
+two coefficients depend only on the 2x2 Gramian of the gradients. The module is built from those pieces so
+other execution strategies can reuse them:
+
+- :func:`take_grads` - one loss's gradients (``None`` for parameters it does not reach);
+- :func:`gramian` - ``[<a,a>, <a,f>, <f,f>]`` as one float64 device tensor (no sync, all-reducible);
+- :func:`pcgrad_coefficients` - ``(c_act, c_afp)`` from the Gramian (the projection decision);
+- :func:`combine` - accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` in fresh storage.
+
+(A caller that can get the Gramian another way can also skip :func:`combine` and run one backward of
+``c_act * L_act + c_afp * L_afp``, which has the same gradient.)
+
+The result is *accumulated* into ``p.grad`` exactly like ``backward()``: unused parameters keep
+``p.grad is None``, and the gradients autograd hands back are never modified in place (autograd may return
+one tensor for several parameters, or an expanded view). The user keeps their optimiser, scheduler,
+clipping and AMP scaler. Under ``torch.distributed`` both gradients are averaged across ranks before the
+projection, so every rank takes the same decision on the global batch (wrap a DDP model's forward in
+``ddp.no_sync()``: afp does the gradient reduction itself); there a parameter unused on every rank gets a
+zero gradient, as under DDP.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Iterable, Literal
+from typing import Iterable, Literal, NamedTuple, Sequence
 
 import torch
 import torch.distributed as dist
@@ -23,6 +38,7 @@ import torch.distributed as dist
 from afp.grounding import GroundingLoss
 
 Mode = Literal["pcgrad", "weighted"]
+Grads = list["torch.Tensor | None"]
 
 
 @dataclass
@@ -41,54 +57,129 @@ class PCGradStats:
         return d
 
 
+class Gram(NamedTuple):
+    """The 2x2 Gramian of (g_act, g_afp) as host floats: ``|g_act|^2``, ``g_act . g_afp``, ``|g_afp|^2``."""
+
+    act_act: float
+    act_afp: float
+    afp_afp: float
+
+
 def _params(params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.Parameter]]) -> list[torch.nn.Parameter]:
-    out = []
+    out, seen = [], set()
     for p in params:
         if isinstance(p, tuple):
             p = p[1]
-        if p.requires_grad:
+        if p.requires_grad and id(p) not in seen:  # a parameter listed twice would get its gradient twice
+            seen.add(id(p))
             out.append(p)
     if not out:
         raise ValueError("afp_backward got no parameters that require grad")
     return out
 
 
-def _grads(loss: torch.Tensor, params: list[torch.nn.Parameter], retain_graph: bool) -> list[torch.Tensor]:
-    """Per-parameter gradients of ``loss`` (zeros where a parameter is unused)."""
-    if not loss.requires_grad:
-        return [torch.zeros_like(p) for p in params]
-    gs = torch.autograd.grad(loss, params, retain_graph=retain_graph, allow_unused=True)
-    return [torch.zeros_like(p) if g is None else g for p, g in zip(params, gs)]
+def take_grads(loss: torch.Tensor, params: Sequence[torch.Tensor], retain_graph: bool) -> Grads:
+    """Per-parameter gradients of ``loss``; ``None`` where the loss does not depend on a parameter.
 
-
-def _dot(a: list[torch.Tensor], b: list[torch.Tensor]) -> float:
-    """Full-vector dot product: float32 BLAS per parameter block, blocks summed in float64.
-
-    No flattened copy of the gradient vector is made (it costs more than the dot itself for big models).
+    The tensors are autograd's own: they may alias each other or be expanded views, so callers must not
+    modify them in place (:func:`combine` never does).
     """
-    return float(sum(float(torch.dot(x.reshape(-1), y.reshape(-1))) for x, y in zip(a, b)))
+    if not loss.requires_grad:
+        return [None] * len(params)
+    return list(torch.autograd.grad(loss, list(params), retain_graph=retain_graph, allow_unused=True))
 
 
-def _all_reduce_mean(grads: list[torch.Tensor]) -> list[torch.Tensor]:
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return grads
-    flat = torch.cat([g.reshape(-1) for g in grads])
+def _acc_dtype(t: torch.Tensor) -> torch.dtype:
+    return torch.float64 if t.dtype == torch.float64 else torch.float32
+
+
+def _block_dot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``x . y`` for one parameter block, accumulated in float32 (float64 for float64 gradients)."""
+    dt = _acc_dtype(x) if x.dtype == y.dtype else torch.float64
+    return torch.dot(x.reshape(-1).to(dt), y.reshape(-1).to(dt)).to(torch.float64)
+
+
+def gramian(g_act: Grads, g_afp: Grads) -> torch.Tensor:
+    """``[|g_act|^2, g_act . g_afp, |g_afp|^2]`` over all blocks: a float64 tensor on the gradients' device.
+
+    Blocks are reduced in float32 (whatever the gradient dtype: bf16 gradients do not give bf16 dots) and
+    summed in float64. Nothing is copied to the host, so the result can be all-reduced (shard-local dots
+    under FSDP sum to the global ones) and read with a single device sync.
+    """
+    terms: list[list[torch.Tensor]] = [[], [], []]
+    device = None
+    for a, f in zip(g_act, g_afp):
+        if a is not None:
+            terms[0].append(_block_dot(a, a))
+            device = a.device
+        if f is not None:
+            terms[2].append(_block_dot(f, f))
+            device = f.device
+        if a is not None and f is not None:
+            terms[1].append(_block_dot(a, f))
+    zero = torch.zeros((), dtype=torch.float64, device=device)
+    return torch.stack([torch.stack(t).sum() if t else zero for t in terms])
+
+
+def is_conflict(gram: Gram) -> bool:
+    """Whether the AFP gradient opposes a non-zero action gradient (PCGrad then projects it)."""
+    return gram.act_afp < 0 and gram.act_act > 0
+
+
+def pcgrad_coefficients(gram: Gram, lam: float, mode: Mode = "pcgrad") -> tuple[float, float]:
+    """``(c_act, c_afp)`` with ``grad = c_act * g_act + c_afp * g_afp``.
+
+    ``g_act + lam * (g_afp - (dot / |g_act|^2) g_act)`` when projecting, else ``g_act + lam * g_afp``.
+    """
+    if mode == "pcgrad" and is_conflict(gram):
+        return 1.0 - lam * gram.act_afp / gram.act_act, float(lam)
+    return 1.0, float(lam)
+
+
+def combine(params: Sequence[torch.Tensor], g_act: Grads, g_afp: Grads, c_act: float, c_afp: float) -> None:
+    """Accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` like ``backward()`` does.
+
+    Each sum is computed out of place into new, non-aliased storage (so it is safe to adopt as ``p.grad``
+    and to modify later); parameters with neither gradient keep their ``p.grad`` (``None`` stays ``None``).
+    """
+    both = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is not None]
+    only_act = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is None]
+    only_afp = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is None and f is not None]
+    out: dict[int, torch.Tensor] = {}
+    if both:
+        sums = torch._foreach_mul([g_act[i] for i in both], c_act)  # type: ignore[misc]
+        torch._foreach_add_(sums, [g_afp[i] for i in both], alpha=c_afp)  # type: ignore[misc]
+        out.update(zip(both, sums))
+    for idx, grads, c in ((only_act, g_act, c_act), (only_afp, g_afp, c_afp)):
+        if idx:
+            out.update(zip(idx, torch._foreach_mul([grads[i] for i in idx], c)))  # type: ignore[misc]
+    existing, adds = [], []
+    for i, g in out.items():
+        p = params[i]
+        if p.grad is None:
+            p.grad = g.to(p.dtype)  # adopted: ``g`` is a new tensor nobody else holds
+        else:
+            existing.append(p.grad)
+            adds.append(g.to(p.grad.dtype))
+    if existing:
+        torch._foreach_add_(existing, adds)
+
+
+def _distributed() -> bool:
+    return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
+
+
+def _all_reduce_mean(params: Sequence[torch.Tensor], grads: Grads) -> Grads:
+    """Average gradients over ranks in one flat all-reduce (``None`` counts as zero)."""
+    flat = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for p, g in zip(params, grads)])
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
     flat /= dist.get_world_size()
-    out, i = [], 0
-    for g in grads:
-        out.append(flat[i : i + g.numel()].view_as(g))
-        i += g.numel()
+    out: Grads = []
+    i = 0
+    for p in params:
+        out.append(flat[i : i + p.numel()].view_as(p))
+        i += p.numel()
     return out
-
-
-def _accumulate(params: list[torch.nn.Parameter], grads: list[torch.Tensor]) -> None:
-    """Add gradients into ``p.grad`` like ``backward()`` does (fresh tensors are adopted, not copied)."""
-    for p, g in zip(params, grads):
-        if p.grad is None:
-            p.grad = g if g.dtype == p.dtype else g.to(p.dtype)
-        else:
-            p.grad.add_(g)
 
 
 def afp_backward(
@@ -101,7 +192,9 @@ def afp_backward(
     """Backward of ``L_act + lam * L_AFP`` with one-sided PCGrad (``mode="pcgrad"``) or plain weighting.
 
     ``mode="weighted"`` runs a single backward of the weighted sum (the cheap option); ``"pcgrad"``
-    needs the two gradients separately (two backward passes through the shared graph).
+    needs the two gradients separately (two backward passes through the shared graph). One device sync
+    per call: the losses' finiteness and the Gramian come back to the host together. Non-finite losses or
+    gradients raise :class:`FloatingPointError` and leave ``p.grad`` untouched.
     """
     if isinstance(afp_loss, GroundingLoss):
         afp_loss = afp_loss.loss
@@ -109,28 +202,37 @@ def afp_backward(
         raise ValueError(f"mode must be 'pcgrad' or 'weighted', got {mode!r}")
     if not math.isfinite(float(lam)) or lam < 0:
         raise ValueError(f"lam must be a finite number >= 0, got {lam}")
+    lam = float(lam)
     if action_loss.dim() != 0 or afp_loss.dim() != 0:
         raise ValueError("action_loss and afp_loss must be scalars")
-    for name, loss in (("action_loss", action_loss), ("afp_loss", afp_loss)):
-        if not torch.isfinite(loss.detach()):
-            raise FloatingPointError(f"{name} is {float(loss.detach())}; refusing to back-propagate it")
     ps = _params(params)
-    distributed = dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
-    if mode == "weighted" and not distributed:
+    losses = torch.stack([action_loss.detach().to(torch.float64),
+                          afp_loss.detach().to(action_loss.device, torch.float64)])
+    if mode == "weighted" and not _distributed():
+        _check_losses(losses.tolist())  # the one sync
         total = action_loss + lam * afp_loss if afp_loss.requires_grad else action_loss
         total.backward(inputs=ps)
         return PCGradStats(float("nan"), False, float("nan"), float("nan"), float("nan"))
-    g_act = _all_reduce_mean(_grads(action_loss, ps, retain_graph=afp_loss.requires_grad))
-    g_afp = _all_reduce_mean(_grads(afp_loss, ps, retain_graph=False))
-    dot, n_act2, n_afp2 = _dot(g_afp, g_act), _dot(g_act, g_act), _dot(g_afp, g_afp)
-    projected = mode == "pcgrad" and dot < 0 and n_act2 > 0
-    # grad = g_act + lam * (g_afp - c * g_act) = (1 - lam * c) * g_act + lam * g_afp, computed in place.
-    act_scale = 1.0 - float(lam) * dot / n_act2 if projected else 1.0
-    if act_scale != 1.0:
-        torch._foreach_mul_(g_act, act_scale)
-    if lam:
-        torch._foreach_add_(g_act, g_afp, alpha=float(lam))
-    _accumulate(ps, g_act)
-    denom = math.sqrt(float(n_act2) * float(n_afp2))
-    cosine = float(dot) / denom if denom > 0 else 0.0
-    return PCGradStats(cosine, projected, math.sqrt(float(n_act2)), math.sqrt(float(n_afp2)), float(dot))
+    g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
+    g_afp = take_grads(afp_loss, ps, retain_graph=False)
+    if _distributed():
+        g_act, g_afp = _all_reduce_mean(ps, g_act), _all_reduce_mean(ps, g_afp)
+    gram_t = gramian(g_act, g_afp)
+    host = torch.cat([losses, gram_t.to(losses.device)]).tolist()  # the one sync
+    _check_losses(host[:2])
+    gram = Gram(*host[2:])
+    if not all(math.isfinite(v) for v in gram):
+        raise FloatingPointError(f"the gradients are not finite (|g_act|^2={gram.act_act}, |g_afp|^2={gram.afp_afp}); "
+                                 "refusing to apply them")
+    c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
+    combine(ps, g_act, g_afp, c_act, c_afp)
+    denom = math.sqrt(gram.act_act * gram.afp_afp)
+    cosine = gram.act_afp / denom if denom > 0 else 0.0
+    return PCGradStats(cosine, mode == "pcgrad" and is_conflict(gram), math.sqrt(gram.act_act),
+                       math.sqrt(gram.afp_afp), gram.act_afp)
+
+
+def _check_losses(values: Sequence[float]) -> None:
+    for name, v in zip(("action_loss", "afp_loss"), values):
+        if not math.isfinite(v):
+            raise FloatingPointError(f"{name} is {v}; refusing to back-propagate it")

@@ -1,3 +1,4 @@
+import math
 import os
 import socket
 
@@ -138,3 +139,141 @@ def test_distributed_two_processes_equal_one_process_on_combined_batch():
         assert torch.allclose(bg, model.bias.grad, atol=1e-6)
         assert projected == single.projected
         assert abs(cosine - single.cosine) < 1e-6
+
+
+# -- any autograd graph: aliased, expanded, reused and unused parameters ------------------------------------
+
+
+def _graph_cases():
+    """(name, loss builder) pairs whose gradients autograd returns aliased, expanded or partly missing."""
+
+    def add_square(a, b, c, t):  # AddBackward hands one tensor to both a and b
+        return ((a + b) ** 2).sum(), ((a - t) ** 2).sum() + ((a + b + 3 * t) ** 2).sum()
+
+    def add_sum(a, b, c, t):  # SumBackward returns an expanded (stride 0) tensor, shared by a and b
+        return (a + b).sum(), -(a + b).sum() * 0.5 + (b * t).sum()
+
+    def used_twice(a, b, c, t):  # a reaches each loss along two paths
+        return (a * a).sum() + (a * t).sum() + (b ** 2).sum(), -(a * a * 2).sum() + (a @ t) * 0.3
+
+    def unused(a, b, c, t):  # c reaches no loss, b only the AFP loss
+        return ((a - t) ** 2).sum(), ((a + t) ** 2).sum() + (b ** 2).sum() * 0.1
+
+    return [("add_square", add_square), ("add_sum", add_sum), ("used_twice", used_twice), ("unused", unused)]
+
+
+def _formula(g_act, g_afp, lam, mode):
+    """The paper's rule on the flattened float64 gradient vectors (None = zero)."""
+    ga = torch.cat([g.double().reshape(-1) for g in g_act])
+    gf = torch.cat([g.double().reshape(-1) for g in g_afp])
+    dot = ga @ gf
+    projected = mode == "pcgrad" and bool(dot < 0) and bool(ga @ ga > 0)
+    if projected:
+        gf = gf - dot / (ga @ ga) * ga
+    return ga + lam * gf, projected
+
+
+def _leaves(dtype, seed):
+    g = torch.Generator().manual_seed(seed)
+    a, b, c = (torch.nn.Parameter(torch.randn(4, generator=g).to(dtype)) for _ in range(3))
+    return a, b, c, torch.randn(4, generator=g).to(dtype)
+
+
+@pytest.mark.parametrize("mode", ["pcgrad", "weighted"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("name,build", _graph_cases())
+def test_any_graph_matches_the_formula_from_separate_gradients(name, build, dtype, mode):
+    lam = 0.7
+    a, b, c, t = _leaves(dtype, 5)
+    # Reference: each loss's gradient taken on its own, one parameter at a time (no aliasing possible).
+    act, aux = build(a, b, c, t)
+    ref_act = [torch.autograd.grad(act, p, retain_graph=True, allow_unused=True)[0] for p in (a, b, c)]
+    ref_afp = [torch.autograd.grad(aux, p, retain_graph=True, allow_unused=True)[0] for p in (a, b, c)]
+    used = [ga is not None or gf is not None for ga, gf in zip(ref_act, ref_afp)]
+    zero = torch.zeros(4, dtype=dtype)
+    expected, projected = _formula([zero if g is None else g for g in ref_act],
+                                   [zero if g is None else g for g in ref_afp], lam, mode)
+    act, aux = build(a, b, c, t)
+    stats = afp_backward(act, aux, [a, b, c], lam=lam, mode=mode)
+    for p, is_used in zip((a, b, c), used):
+        assert (p.grad is not None) is is_used, "unused parameters must keep grad None like backward()"
+        if p.grad is not None:
+            assert p.grad.dtype == dtype
+    got = torch.cat([(zero if p.grad is None else p.grad).double() for p in (a, b, c)])
+    tol = 1e-5 if dtype == torch.float32 else 2e-2
+    assert torch.allclose(got, expected, rtol=tol, atol=tol * (1 + expected.abs().max())), (got, expected)
+    if mode == "pcgrad":
+        assert stats.projected is projected
+        assert math.isfinite(stats.cosine) and isinstance(stats.dot, float)
+    # The adopted gradients own their storage: no two parameters share memory.
+    ptrs = [p.grad.data_ptr() for p in (a, b, c) if p.grad is not None]
+    assert len(set(ptrs)) == len(ptrs)
+
+
+def test_the_cases_include_real_projections_and_aliasing():
+    """Guard the case list itself: some project, and autograd really aliases their gradients."""
+    a, b, c, t = _leaves(torch.float32, 5)
+    cases = dict(_graph_cases())
+    ga, gb = torch.autograd.grad(cases["add_sum"](a, b, c, t)[0], [a, b])
+    assert ga.data_ptr() == gb.data_ptr() and ga.stride() == (0,)
+    ga, gb = torch.autograd.grad(cases["add_square"](a, b, c, t)[0], [a, b])
+    assert ga is gb
+    n_proj = 0
+    for _, build in _graph_cases():
+        a, b, c, t = _leaves(torch.float32, 5)
+        n_proj += afp_backward(*build(a, b, c, t), [a, b, c], lam=0.7).projected
+    assert 1 <= n_proj < 4
+
+
+def test_bf16_gradient_dots_are_accumulated_in_float32():
+    """2**14 products of 1 in bf16 would stall at 256; the Gramian must count them all."""
+    p = torch.nn.Parameter(torch.ones(2**14, dtype=torch.bfloat16))
+    act = p.sum()
+    aux = -(p * 0.5).sum()
+    stats = afp_backward(act, aux, [p], lam=1.0)
+    assert stats.g_act_norm == pytest.approx(2**7)
+    assert stats.dot == pytest.approx(-(2**13))
+    assert stats.projected and p.grad.dtype == torch.bfloat16
+    # projected: g_afp - (dot / |g_act|^2) g_act = -0.5 + 0.5 = 0, so grad = g_act
+    assert torch.equal(p.grad, torch.ones_like(p))
+
+
+def test_accumulates_into_existing_grads_and_keeps_none_for_unused():
+    a, b, c, t = _leaves(torch.float32, 7)
+    act, aux = ((a - t) ** 2).sum(), ((a + t) ** 2).sum()
+    g_act = torch.autograd.grad(act, a, retain_graph=True)[0]
+    g_afp = torch.autograd.grad(aux, a, retain_graph=True)[0]
+    expected, _ = _formula([g_act], [g_afp], 2.0, "pcgrad")
+    a.grad = torch.full((4,), 3.0)
+    afp_backward(act, aux, [a, b, c], lam=2.0)
+    assert torch.allclose(a.grad.double(), expected + 3.0, atol=1e-5)
+    assert b.grad is None and c.grad is None
+
+
+def test_non_finite_gradients_are_refused_and_grads_left_untouched():
+    p = torch.nn.Parameter(torch.tensor([0.0, 1.0]))
+    act = (p ** 2).sum()
+    aux = torch.sqrt(p).sum()  # finite value, infinite gradient at 0
+    with pytest.raises(FloatingPointError, match="not finite"):
+        afp_backward(act, aux, [p], lam=1.0)
+    assert p.grad is None
+
+
+def test_building_blocks_compose_to_one_weighted_backward():
+    """pcgrad_coefficients applied as loss weights in ONE backward give afp_backward's gradient."""
+    from afp.pcgrad import Gram, gramian, pcgrad_coefficients, take_grads
+
+    a, b, c, t = _leaves(torch.float32, 5)
+    act, aux = dict(_graph_cases())["add_square"](a, b, c, t)
+    ps = [a, b, c]
+    gram = Gram(*gramian(take_grads(act, ps, True), take_grads(aux, ps, True)).tolist())
+    c_act, c_afp = pcgrad_coefficients(gram, 0.7)
+    (c_act * act + c_afp * aux).backward(retain_graph=True)
+    one_pass = [None if p.grad is None else p.grad.clone() for p in ps]
+    for p in ps:
+        p.grad = None
+    afp_backward(act, aux, ps, lam=0.7)
+    for x, y in zip(one_pass, [p.grad for p in ps]):
+        assert (x is None) == (y is None)
+        if x is not None:
+            assert torch.allclose(x, y, atol=1e-5)
