@@ -15,10 +15,22 @@ from typing import Literal, Mapping, Sequence
 import torch
 import torch.nn.functional as F
 
-from afp.mask_store import camera_short_name
+from afp.errors import UserError
+from afp.mask_store import short_camera_names
 from afp.protocol import ImageFit, TokenGrid, ViewGrid
 
 Reduction = Literal["sum", "mean"]
+
+
+class MaskError(UserError, ValueError):
+    """Masks given to the AFP loss have the wrong shape, dtype or range, or miss a camera."""
+
+
+class MissingMaskError(MaskError, KeyError):
+    """No mask was given for one of the policy's cameras."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""
 
 
 def _area_matrix(n_in: int, n_out: int, *, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
@@ -65,16 +77,16 @@ def _as_b1hw(m: torch.Tensor, camera: str) -> torch.Tensor:
     if m.dim() == 3:
         m = m.unsqueeze(1)
     if m.dim() != 4 or m.shape[1] != 1:
-        raise ValueError(f"mask for camera {camera!r} must be [B, H, W] or [B, 1, H, W], got shape {tuple(m.shape)}")
+        raise MaskError(f"mask for camera {camera!r} must be [B, H, W] or [B, 1, H, W], got shape {tuple(m.shape)}")
     if not m.is_floating_point():
-        raise ValueError(f"mask for camera {camera!r} must be a float tensor in [0, 1], got dtype {m.dtype}")
+        raise MaskError(f"mask for camera {camera!r} must be a float tensor in [0, 1], got dtype {m.dtype}")
     if m.shape[-1] == 0 or m.shape[-2] == 0:
-        raise ValueError(f"mask for camera {camera!r} is empty (shape {tuple(m.shape)})")
+        raise MaskError(f"mask for camera {camera!r} is empty (shape {tuple(m.shape)})")
     if not torch.isfinite(m).all():
-        raise ValueError(f"mask for camera {camera!r} contains NaN or inf")
+        raise MaskError(f"mask for camera {camera!r} contains NaN or inf")
     lo, hi = float(m.min()), float(m.max())
     if lo < -1e-6 or hi > 1 + 1e-6:
-        raise ValueError(f"mask for camera {camera!r} must be in [0, 1], got values in [{lo:.4g}, {hi:.4g}]")
+        raise MaskError(f"mask for camera {camera!r} must be in [0, 1], got values in [{lo:.4g}, {hi:.4g}]")
     return m.float().clamp(0, 1)
 
 
@@ -91,31 +103,33 @@ def pool_mask_to_grid(
     views = grid.views
     if isinstance(masks, torch.Tensor):
         if masks.dim() != 4 or masks.shape[1] != len(views):
-            raise ValueError(
+            raise MaskError(
                 f"a mask tensor must be [B, V={len(views)}, H, W] for cameras {grid.cameras}, got {tuple(masks.shape)}"
             )
         per_view = [masks[:, i] for i in range(len(views))]
     elif isinstance(masks, Mapping):
-        by_short = {camera_short_name(k): v for k, v in masks.items()}
+        given = short_camera_names(masks)
+        wanted = short_camera_names(v.camera for v in views)
+        by_short = {given[k]: v for k, v in masks.items()}
         per_view = []
         for v in views:
             m = masks.get(v.camera)
             if m is None:
-                m = by_short.get(camera_short_name(v.camera))
+                m = by_short.get(wanted[v.camera])
             if m is None:
-                raise KeyError(f"no mask for camera {v.camera!r}; masks given for {sorted(masks)}")
+                raise MissingMaskError(f"no mask for camera {v.camera!r}; masks given for {sorted(masks)}")
             per_view.append(m)
     else:
         per_view = list(masks)
         if len(per_view) != len(views):
-            raise ValueError(f"got {len(per_view)} masks for {len(views)} views {grid.cameras}")
+            raise MaskError(f"got {len(per_view)} masks for {len(views)} views {grid.cameras}")
     pooled, batch = [], None
     for v, m in zip(views, per_view):
         m = _as_b1hw(m, v.camera)
         if batch is None:
             batch = m.shape[0]
         elif m.shape[0] != batch:
-            raise ValueError(f"mask batch sizes differ across cameras ({batch} vs {m.shape[0]} for {v.camera!r})")
+            raise MaskError(f"mask batch sizes differ across cameras ({batch} vs {m.shape[0]} for {v.camera!r})")
         pooled.append(pool_view(m, v))
     return torch.cat(pooled, dim=1)
 
@@ -184,7 +198,7 @@ def afp_loss(
         raise ValueError("attention contains NaN or inf (check the adapter's capture)")
     if (a_det < 0).any():
         raise ValueError("attention must be non-negative (softmax probabilities)")
-    w = w.to(attention.dtype)
+    w = w.to(attention.device, attention.dtype)  # masks usually come from the CPU loader
     a_layers = attention if attention.dim() == 3 else attention.unsqueeze(0)
     empty_mask = w.sum(dim=-1) < eps
     zero_att = (a_layers.detach().sum(dim=-1) <= 0).any(dim=0) & ~empty_mask

@@ -25,19 +25,45 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from afp.atomic import atomic_write_bytes
+from afp.errors import UserError
 
 FORMAT = "afp-mask-store"
 VERSION = 1
 _EPISODE_RE = re.compile(r"^episode_(\d{6})\.safetensors$")
 
 
-class MaskStoreError(RuntimeError):
+class MaskStoreError(UserError, RuntimeError):
     """A mask store is missing, corrupt or does not match what was asked of it."""
+
+
+class CameraNameClash(UserError, ValueError):
+    """Two dataset cameras map to one mask key, so their masks would silently overwrite each other."""
 
 
 def camera_short_name(key: str) -> str:
     """``observation.images.top`` -> ``top`` (a bare name is returned unchanged)."""
     return key.rsplit(".", 1)[-1]
+
+
+def short_camera_names(keys: Iterable[str]) -> dict[str, str]:
+    """``{key: short name}`` for a set of camera keys, refusing two keys that share a short name.
+
+    ``observation.images.top.rgb`` and ``observation.images.wrist.rgb`` would both become ``rgb``; the same
+    key given twice (or a full key and its own short name) is fine.
+    """
+    out: dict[str, str] = {}
+    owner: dict[str, str] = {}
+    for key in keys:
+        name = camera_short_name(key)
+        other = owner.get(name)
+        if other is not None and other != key and name not in (other, key):
+            raise CameraNameClash(
+                f"cameras {other!r} and {key!r} both map to the mask key {name!r} (the last part of the key); "
+                "rename one camera so the last parts of their keys differ"
+            )
+        owner.setdefault(name, key)
+        out[key] = name
+    return out
 
 
 def mask_feature_key(camera: str) -> str:
@@ -104,8 +130,9 @@ class MaskStore:
             raise MaskStoreError(f"episode {episode}: no cameras given")
         tensors: dict[str, torch.Tensor] = {}
         n_frames = None
+        names = short_camera_names(masks)
         for cam, m in masks.items():
-            name = camera_short_name(cam)
+            name = names[cam]
             m = torch.as_tensor(m)
             if m.dim() == 4 and m.shape[1] == 1:
                 m = m[:, 0]

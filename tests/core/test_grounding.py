@@ -135,3 +135,51 @@ def test_loss_properties_never_nan(b, n, seed, zero_frac):
     if gl.loss.requires_grad:
         gl.loss.backward()
         assert torch.isfinite(a.grad).all()
+
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_loss_moves_cpu_masks_to_the_attention_device_and_dtype(device):
+    """The loader's masks are CPU float64/32; attention lives on the policy's device (CUDA in practice)."""
+    a = torch.tensor([[1.0, 3.0], [2.0, 2.0]], device=device, dtype=torch.float32, requires_grad=True)
+    w = torch.tensor([[1.0, 0.0], [0.5, 0.5]], dtype=torch.float64)  # CPU, another dtype
+    gl = afp_loss(a, w)
+    assert gl.loss.device == a.device and gl.loss.dtype == torch.float32
+    gl.loss.backward()
+    assert a.grad is not None and a.grad.device == a.device
+
+
+def test_two_cameras_sharing_a_mask_key_are_refused():
+    from afp.errors import UserError
+    from afp.mask_store import short_camera_names
+
+    g = TokenGrid((ViewGrid("observation.images.top.rgb", 0, 1, 1), ViewGrid("observation.images.wrist.rgb", 1, 1, 1)))
+    masks = {"observation.images.top.rgb": torch.ones(1, 4, 4), "observation.images.wrist.rgb": torch.zeros(1, 4, 4)}
+    with pytest.raises(UserError, match="'observation.images.top.rgb' and 'observation.images.wrist.rgb' both map"):
+        pool_mask_to_grid(masks, g)
+    with pytest.raises(UserError, match="mask key 'rgb'"):
+        short_camera_names(["observation.images.top.rgb", "observation.images.wrist.rgb"])
+    # a full key next to its own short name, or repeated keys, are one camera, not a clash
+    assert short_camera_names(["observation.images.top", "top", "observation.images.top"]) == {
+        "observation.images.top": "top", "top": "top"}
+
+
+def test_mask_store_refuses_two_cameras_with_one_key(tmp_path):
+    from afp.mask_store import CameraNameClash, MaskStore
+
+    s = MaskStore(tmp_path / "m", create=True)
+    with pytest.raises(CameraNameClash, match="both map"):
+        s.write_episode(0, {"observation.images.top.rgb": torch.rand(2, 4, 4),
+                            "observation.images.wrist.rgb": torch.rand(2, 4, 4)})
+    assert s.episodes() == [] and s.cameras == {}
+
+
+def test_mask_errors_are_user_errors_with_one_line_messages():
+    from afp.errors import UserError
+
+    for masks in ({"top": torch.ones(2, 4, 4, dtype=torch.int64)}, {"other": torch.ones(2, 4, 4)}):
+        with pytest.raises(UserError) as e:
+            pool_mask_to_grid(masks, grid1())
+        assert "\n" not in str(e.value) and not str(e.value).startswith("'")
