@@ -1,9 +1,16 @@
 """Training checkpoints as safetensors: trainable weights, optimiser, scheduler, RNG and step.
 
-A checkpoint is a folder written under a temporary name and renamed into place, and ``latest`` is
-updated last, so an interrupted save never leaves a half checkpoint that resume would pick. Loading
-checks integrity (safetensors header and sizes) and that the checkpoint belongs to this run (adapter,
-trainable parameter names and shapes); anything else is refused with :class:`CheckpointError`.
+A checkpoint is a folder written under a temporary name (``.tmp_step_*``), fsynced file by file, renamed
+into place, and only then does ``latest`` move (itself written atomically, folder synced), so neither a
+kill nor a power loss leaves ``latest`` pointing at a half-written or empty checkpoint. ``state.json``
+holds a sha256 per file; loading verifies them. If ``latest`` is missing, corrupt or points nowhere, the
+newest intact kept checkpoint is used instead, with a warning naming both. Loading also checks that the
+checkpoint belongs to this run (adapter, trainable parameter names and shapes); anything else is refused
+with :class:`CheckpointError`.
+
+Exact resume: the weights after a resume are bit-identical to an uninterrupted run on the CPU. On a GPU
+they are only as reproducible as the kernels are (set ``torch.use_deterministic_algorithms(True)`` and
+``CUBLAS_WORKSPACE_CONFIG=:4096:8`` for bit-identical runs there).
 """
 
 from __future__ import annotations
@@ -13,20 +20,27 @@ import json
 import os
 import random
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from afp.atomic import atomic_write_text, fsync_dir, fsync_tree, remove_stale_temps, sha256_file, storage_errors
+from afp.errors import UserError
+
 FORMAT = "afp-checkpoint"
-VERSION = 1
+VERSION = 2  # 2: sha256 per file in state.json ("files"); version 1 checkpoints load without that check
+FILES = ("trainable.safetensors", "optimizer.safetensors", "rng.safetensors")
+#: Name prefixes of what a killed save leaves in ``checkpoints/``.
+STALE_PREFIXES = (".tmp_step_", ".latest.")
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A checkpoint is missing, corrupt, or does not match this run."""
 
 
@@ -94,6 +108,25 @@ class TrainState:
     extra: dict[str, Any]
 
 
+def _step_dirs(ckpt_root: Path) -> list[Path]:
+    """Kept checkpoint folders, oldest first."""
+    if not ckpt_root.is_dir():
+        return []
+    return sorted(p for p in ckpt_root.iterdir() if p.is_dir() and p.name.startswith("step_"))
+
+
+def _step_of(path: Path) -> int:
+    try:
+        return int(path.name.removeprefix("step_"))
+    except ValueError:
+        return -1
+
+
+def remove_stale(run_dir: Path) -> list[Path]:
+    """Delete temporary folders and files left by saves that were killed; returns what was removed."""
+    return remove_stale_temps(Path(run_dir) / "checkpoints", STALE_PREFIXES)
+
+
 def save_checkpoint(
     run_dir: Path,
     *,
@@ -106,50 +139,114 @@ def save_checkpoint(
     extra: dict[str, Any] | None = None,
     keep: int = 2,
 ) -> Path:
-    """Write ``run_dir/checkpoints/step_XXXXXXXX`` atomically and point ``latest`` at it."""
-    ckpt_root = run_dir / "checkpoints"
-    ckpt_root.mkdir(parents=True, exist_ok=True)
+    """Write ``run_dir/checkpoints/step_XXXXXXXX`` durably and atomically, then point ``latest`` at it.
+
+    Kept checkpoints beyond ``keep`` are pruned, as are folders of later steps than this one (left by an
+    abandoned future, e.g. after resuming from a fallback checkpoint).
+    """
+    ckpt_root = Path(run_dir) / "checkpoints"
     final = ckpt_root / f"step_{step:08d}"
     tmp = ckpt_root / f".tmp_step_{step:08d}_{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    save_file({n: p.detach().cpu().contiguous() for n, p in named_params}, str(tmp / "trainable.safetensors"))
-    opt_t, opt_meta = _optimizer_tensors(optimizer)
-    save_file(opt_t, str(tmp / "optimizer.safetensors"))
-    rng_t, rng_meta = _rng_state()
-    save_file(rng_t, str(tmp / "rng.safetensors"))
-    state = {
-        "format": FORMAT,
-        "version": VERSION,
-        "step": step,
-        "fingerprint": fp,
-        "config": config,
-        "optimizer": opt_meta,
-        "scheduler": scheduler.state_dict() if scheduler is not None else None,
-        "rng": rng_meta,
-        "extra": extra or {},
-    }
-    (tmp / "state.json").write_text(json.dumps(state, default=str))
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    latest_tmp = ckpt_root / ".latest.tmp"
-    latest_tmp.write_text(final.name)
-    os.replace(latest_tmp, ckpt_root / "latest")
-    old = sorted(p for p in ckpt_root.iterdir() if p.is_dir() and p.name.startswith("step_"))
-    for p in old[:-keep]:
+    with storage_errors(ckpt_root, "write a checkpoint in"):
+        ckpt_root.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir()
+        try:
+            save_file({n: p.detach().cpu().contiguous() for n, p in named_params}, str(tmp / FILES[0]))
+            opt_t, opt_meta = _optimizer_tensors(optimizer)
+            save_file(opt_t, str(tmp / FILES[1]))
+            rng_t, rng_meta = _rng_state()
+            save_file(rng_t, str(tmp / FILES[2]))
+            state = {
+                "format": FORMAT,
+                "version": VERSION,
+                "step": step,
+                "fingerprint": fp,
+                "config": config,
+                "optimizer": opt_meta,
+                "scheduler": scheduler.state_dict() if scheduler is not None else None,
+                "rng": rng_meta,
+                "extra": extra or {},
+                "files": {name: sha256_file(tmp / name) for name in FILES},
+            }
+            (tmp / "state.json").write_text(json.dumps(state, default=str))
+            fsync_tree(tmp)
+            if final.exists():
+                shutil.rmtree(final)
+            os.replace(tmp, final)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        fsync_dir(ckpt_root)
+        atomic_write_text(ckpt_root / "latest", final.name)
+    dirs = _step_dirs(ckpt_root)
+    for p in [d for d in dirs if _step_of(d) > step] + [d for d in dirs if _step_of(d) <= step][:-keep]:
         shutil.rmtree(p, ignore_errors=True)
     return final
 
 
-def latest_checkpoint(run_dir: Path) -> Path | None:
-    pointer = run_dir / "checkpoints" / "latest"
-    if not pointer.exists():
-        return None
-    path = run_dir / "checkpoints" / pointer.read_text().strip()
+def verify_checkpoint(path: Path) -> dict[str, Any]:
+    """The checkpoint's ``state.json`` after checking its format and every file's sha256."""
+    state_file = path / "state.json"
     if not path.is_dir():
-        raise CheckpointError(f"{pointer} points at {path.name}, which does not exist")
-    return path
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if not state_file.exists():
+        raise CheckpointError(f"{path} is not an afp checkpoint (no state.json)")
+    try:
+        state = json.loads(state_file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{state_file} is corrupt: {e}") from e
+    fmt = state.get("format") if isinstance(state, dict) else None
+    if fmt != FORMAT:
+        raise CheckpointError(f"{path} is not an afp checkpoint (format={fmt!r})")
+    for name, digest in (state.get("files") or {}).items():
+        f = path / name
+        if not f.exists():
+            raise CheckpointError(f"checkpoint {path} is corrupt: {name} is missing")
+        if sha256_file(f) != digest:
+            raise CheckpointError(f"checkpoint {path} is corrupt: {name} does not match its sha256 in state.json")
+    return state
+
+
+def has_checkpoints(run_dir: Path) -> bool:
+    """Whether a run folder holds any checkpoint (intact or not): then a fresh run must not reuse it."""
+    ckpt_root = Path(run_dir) / "checkpoints"
+    return (ckpt_root / "latest").exists() or bool(_step_dirs(ckpt_root))
+
+
+def latest_checkpoint(run_dir: Path, *, warn: Callable[[str], None] | None = None) -> Path | None:
+    """The checkpoint to resume from: ``latest`` if intact, else the newest intact kept one (with a warning).
+
+    ``None`` when the run has no checkpoint at all; :class:`CheckpointError` when none is intact.
+    """
+    ckpt_root = Path(run_dir) / "checkpoints"
+    pointer = ckpt_root / "latest"
+    named = None
+    if pointer.exists():
+        try:
+            named = pointer.read_text().strip() or None
+        except (OSError, UnicodeDecodeError):
+            named = None
+    dirs = _step_dirs(ckpt_root)[::-1]
+    if named is None and not pointer.exists() and not dirs:
+        return None
+    order = ([ckpt_root / named] if named else []) + [d for d in dirs if d.name != named]
+    problems: list[str] = [] if named else [f"{pointer} is missing or unreadable"]
+    for cand in order:
+        try:
+            verify_checkpoint(cand)
+        except CheckpointError as e:
+            problems.append(str(e))
+            continue
+        if cand.name != named:
+            (warn or (lambda m: warnings.warn(m, stacklevel=3)))(
+                f"latest checkpoint {named or '(none)'} is unusable ({problems[0]}); "
+                f"falling back to {cand.name}, the newest intact checkpoint"
+            )
+        return cand
+    raise CheckpointError(
+        f"no intact checkpoint in {ckpt_root} ({'; '.join(problems)}); start a new run in another output folder"
+    )
 
 
 def _load_st(path: Path) -> dict[str, torch.Tensor]:
@@ -168,21 +265,18 @@ def load_checkpoint(
     optimizer: torch.optim.Optimizer,
     scheduler: Any,
     fp: str,
+    verified: bool = False,
 ) -> TrainState:
-    """Restore weights, optimiser, scheduler and RNG in place; return the step and saved config."""
-    state_file = path / "state.json"
-    if not state_file.exists():
-        raise CheckpointError(f"{path} is not an afp checkpoint (no state.json)")
-    try:
-        state = json.loads(state_file.read_text())
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{state_file} is corrupt: {e}") from e
-    if state.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not an afp checkpoint (format={state.get('format')!r})")
-    if state["fingerprint"] != fp:
+    """Restore weights, optimiser, scheduler and RNG in place; return the step and saved config.
+
+    Every file is checked against its sha256 first (unless ``verified``: :func:`latest_checkpoint` just
+    did), so a corrupt checkpoint changes nothing.
+    """
+    state = json.loads((path / "state.json").read_text()) if verified else verify_checkpoint(path)
+    if state.get("fingerprint") != fp:
         raise CheckpointError(
             f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
-            f"parameters (fingerprint {state['fingerprint']} != {fp})"
+            f"parameters (fingerprint {state.get('fingerprint')} != {fp})"
         )
     weights = _load_st(path / "trainable.safetensors")
     params = dict(named_params)

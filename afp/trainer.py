@@ -12,6 +12,7 @@ import json
 import math
 import random
 import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,10 +22,13 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from afp.checkpoint import CheckpointError, fingerprint, latest_checkpoint, load_checkpoint, save_checkpoint
+from afp.atomic import atomic_write_text, storage_errors
+from afp.checkpoint import (CheckpointError, fingerprint, has_checkpoints, latest_checkpoint, load_checkpoint,
+                            remove_stale, save_checkpoint)
 from afp.config import RESUMABLE_CHANGES, FinetuneConfig
 from afp.curves import plot_curves, read_jsonl
 from afp.data import MaskedLeRobotDataset, StepBatches, load_metadata
+from afp.errors import UserError
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp.mask_store import mask_feature_key
 from afp.pcgrad import afp_backward
@@ -32,7 +36,7 @@ from afp.plugins import get_adapter
 from afp.protocol import check_attention
 
 
-class TrainingError(RuntimeError):
+class TrainingError(UserError, RuntimeError):
     """Training cannot go on (NaN loss, bad batch); the last checkpoint is kept."""
 
 
@@ -45,6 +49,8 @@ class FinetuneResult:
     last: dict[str, float] = field(default_factory=dict)
     projections: int = 0
     interrupted: bool = False
+    #: The signal (``signal.SIGTERM``, ``signal.SIGINT``) that stopped the run, if one did.
+    stop_signal: int | None = None
 
 
 def seed_everything(seed: int) -> None:
@@ -115,9 +121,18 @@ def finetune(
     log: Callable[[str], None] = print,
     stop_after: int | None = None,
 ) -> FinetuneResult:
-    """Run (or resume) one fine-tuning run as configured. ``stop_after`` ends early (tests of resume)."""
+    """Run (or resume) one fine-tuning run as configured. ``stop_after`` ends early (tests of resume).
+
+    SIGTERM (what schedulers send on preemption) and SIGINT finish the current step, save a checkpoint and
+    return with ``interrupted=True``; a second signal stops at once (the last checkpoint is kept). Resuming
+    reproduces the uninterrupted run bit for bit on the CPU; on a GPU only with deterministic kernels (see
+    :mod:`afp.checkpoint`).
+    """
     out = Path(cfg.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    with storage_errors(out, "create the output folder"):
+        out.mkdir(parents=True, exist_ok=True)
+    for stale in remove_stale(out):
+        log(f"removed {stale}, left by a checkpoint save that was interrupted")
     seed_everything(cfg.seed)
     device = torch.device(cfg.device)
 
@@ -147,22 +162,23 @@ def finetune(
     start = 0
     log_path = out / "log.jsonl"
     if resume:
-        ckpt = latest_checkpoint(out)
+        ckpt = latest_checkpoint(out, warn=lambda m: log(f"warning: {m}"))
         if ckpt is None:
             raise CheckpointError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp)
+        state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
+                                verified=True)
         _check_resume_config(state.config, cfg)
         start = state.step
         projections_total = int(state.extra.get("projections", 0))
         log(f"resumed from {ckpt} at step {start}")
         rows = [r for r in read_jsonl(log_path) if r.get("step", 0) <= start]
-        log_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in rows))
     else:
-        if latest_checkpoint(out) is not None:
+        if has_checkpoints(out):
             raise CheckpointError(f"{out} already holds checkpoints: pass --resume to continue, or choose a new output_dir")
         projections_total = 0
-        log_path.write_text("")
-    (out / "config.yaml").write_text(cfg.to_yaml())
+        atomic_write_text(log_path, "")
+    atomic_write_text(out / "config.yaml", cfg.to_yaml())
     log(f"adapter {cfg.adapter}: {sum(p.numel() for p in params):,} trainable parameters "
         f"({len(named)} tensors), cameras {cameras}, {len(dataset)} frames, masks from "
         f"{getattr(dataset.source, 'root', dataset.source)}")
@@ -177,12 +193,7 @@ def finetune(
     )
     result = FinetuneResult(out, start, None, projections=projections_total)
     window = _Window()
-    interrupted = {"flag": False}
-
-    def _on_sigint(signum: int, frame: Any) -> None:  # finish the step, save, then stop
-        interrupted["flag"] = True
-
-    old_handler = signal.signal(signal.SIGINT, _on_sigint) if _is_main_thread() else None
+    stop = _StopSignals()
 
     def checkpoint(step: int) -> None:
         save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
@@ -195,11 +206,22 @@ def finetune(
                    TextColumn("{task.fields[stats]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                    disable=not progress, transient=False)
     step = start
+    last_saved = start if resume else -1
+    early = False
     try:
-        with bar:
+        with stop, bar:
             task = bar.add_task("train", total=cfg.steps, completed=start, adapter=cfg.adapter, stats="")
             t_last = time.perf_counter()
-            for raw in loader:
+            batches = iter(loader)
+            while stop.signum is None:
+                try:
+                    raw = next(batches)
+                except StopIteration:
+                    break
+                except Exception:
+                    if stop.signum is None:
+                        raise
+                    break  # a terminal's Ctrl-C also reaches loader workers; the state after `step` is intact
                 t0 = time.perf_counter()
                 stats = _train_step(adapter, policy, raw, cameras, cfg, named, params, optimizer, scheduler, step, device)
                 stats["step_time"] = time.perf_counter() - t0
@@ -219,27 +241,26 @@ def finetune(
                 bar.update(task, completed=step)
                 if step % cfg.save_every == 0 or step == cfg.steps:
                     checkpoint(step)
-                if interrupted["flag"] or (stop_after is not None and step >= stop_after):
-                    if step % cfg.save_every != 0 and step != cfg.steps:
-                        checkpoint(step)
-                    result.interrupted = True
+                    last_saved = step
+                if stop_after is not None and step >= stop_after:
+                    early = True
                     break
-    except KeyboardInterrupt:
-        checkpoint(step)
-        result.interrupted = True
+            result.stop_signal = stop.signum
+            result.interrupted = early or (stop.signum is not None and step < cfg.steps)
+            if result.interrupted and last_saved != step:
+                checkpoint(step)  # a second signal during this save stops at once; the previous one is kept
     finally:
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
         plot_curves(read_jsonl(log_path), out / "curves.png", title=f"{cfg.adapter} lam={cfg.afp.lam} mode={cfg.afp.mode}")
     result.steps_done = step
     if result.interrupted:
-        log(f"stopped at step {step}; checkpoint saved. Resume with: afp finetune --resume --output-dir {out} ...")
+        why = f" by {signal.Signals(result.stop_signal).name}" if result.stop_signal is not None else ""
+        log(f"stopped{why} at step {step}; checkpoint saved. Resume with: afp finetune --resume --output-dir {out} ...")
         return result
     policy.eval()
     policy_dir = out / "policy"
     adapter.save_policy(policy, str(policy_dir))
     result.policy_dir = policy_dir
-    (out / "summary.json").write_text(json.dumps({
+    atomic_write_text(out / "summary.json", json.dumps({
         "steps": step, "first": result.first, "last": result.last, "projections": result.projections,
         "projection_rate": result.projections / max(1, step) if cfg.afp.mode == "pcgrad" else None,
         "policy_dir": str(policy_dir),
@@ -248,10 +269,39 @@ def finetune(
     return result
 
 
-def _is_main_thread() -> bool:
-    import threading
+class _StopSignals:
+    """While active, SIGTERM and SIGINT ask the loop to stop after the current step (``signum`` is set).
 
-    return threading.current_thread() is threading.main_thread()
+    A second signal restores the previous handlers and re-raises itself, so it acts at once (SIGINT:
+    ``KeyboardInterrupt``, SIGTERM: the default termination). Only the main thread can install handlers;
+    elsewhere this does nothing.
+    """
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is None:
+            self.signum = signum
+            return
+        self._restore()
+        signal.raise_signal(signum)
+
+    def _restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+    def __enter__(self) -> "_StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            self._old = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._restore()
 
 
 def _train_step(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], cameras: list[str], cfg: FinetuneConfig,
