@@ -9,6 +9,11 @@ tears more than the episode being written)::
 
 ``<camera>`` is the short camera name: the last part of the dataset key ``observation.images.<camera>``.
 Frame ``f`` of tensor ``<camera>`` in episode ``e`` is the mask for that episode's ``frame_index == f``.
+
+Reading is per frame: a file's safetensors header is parsed (and checked against the file's size) once,
+then each :meth:`MaskStore.get` is one ``pread`` of that frame's bytes, so random access over a whole
+dataset costs about what the dataset's own frame reads cost (a bounded LRU keeps the open files). Writes
+go through :mod:`afp.atomic`: temporary file, fsync, rename, fsync of the folder.
 """
 
 from __future__ import annotations
@@ -16,20 +21,23 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
+import struct
+from collections import OrderedDict
 from pathlib import Path
 from typing import Iterable, Mapping
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from afp.atomic import atomic_write_bytes
+from afp.atomic import atomic_write_bytes, atomic_write_with, remove_stale_temps, storage_errors
 from afp.errors import UserError
 
 FORMAT = "afp-mask-store"
 VERSION = 1
 _EPISODE_RE = re.compile(r"^episode_(\d{6})\.safetensors$")
+_DTYPES = {"F16": torch.float16, "BF16": torch.bfloat16, "F32": torch.float32}
+#: What a killed writer leaves in the store folder (see :func:`afp.atomic.atomic_write_with`).
+STALE_PREFIXES = (".episode_", ".index.json.")
 
 
 class MaskStoreError(UserError, RuntimeError):
@@ -71,14 +79,95 @@ def mask_feature_key(camera: str) -> str:
     return f"observation.afp_mask.{camera_short_name(camera)}"
 
 
-class MaskStore:
-    """Read and write a mask store. Reading caches one episode at a time (training reads in order)."""
+class _EpisodeFile:
+    """One episode file opened for per-frame reads: its header parsed and checked, the file kept open."""
 
-    def __init__(self, root: str | os.PathLike[str], *, create: bool = False) -> None:
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        try:
+            self.fd = os.open(path, os.O_RDONLY)
+        except OSError as e:
+            raise MaskStoreError(f"{path} is unreadable: {e.strerror}") from e
+        try:
+            self.tensors = self._read_header()
+        except BaseException:
+            os.close(self.fd)
+            raise
+
+    def _corrupt(self, why: str) -> MaskStoreError:
+        return MaskStoreError(f"{self.path} is corrupt or truncated ({why}); delete it and write the episode again "
+                              "(`afp masks predict` skips finished episodes)")
+
+    def _read_header(self) -> dict[str, tuple[torch.dtype, int, tuple[int, int, int]]]:
+        size = os.fstat(self.fd).st_size
+        head = os.pread(self.fd, 8, 0)
+        if len(head) < 8:
+            raise self._corrupt(f"{size} bytes, no safetensors header")
+        (n,) = struct.unpack("<Q", head)
+        if n > min(size - 8, 100_000_000):
+            raise self._corrupt("header length beyond the end of the file")
+        try:
+            header = json.loads(os.pread(self.fd, n, 8))
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise self._corrupt(f"unreadable header: {e}") from e
+        if not isinstance(header, dict):
+            raise self._corrupt("header is not a JSON object")
+        out = {}
+        for name, info in header.items():
+            if name == "__metadata__":
+                continue
+            try:
+                dtype, shape, (start, end) = _DTYPES[info["dtype"]], tuple(info["shape"]), info["data_offsets"]
+            except (KeyError, TypeError, ValueError) as e:
+                raise self._corrupt(f"tensor {name!r} has dtype/shape {info.get('dtype') if isinstance(info, dict) else info!r},"
+                                    " expected float16 [n_frames, H, W]") from e
+            if len(shape) != 3:
+                raise self._corrupt(f"tensor {name!r} has shape {list(shape)}, expected [n_frames, H, W]")
+            if end - start != shape[0] * shape[1] * shape[2] * dtype.itemsize:
+                raise self._corrupt(f"tensor {name!r}: byte range does not fit its shape")
+            if 8 + n + end > size:
+                raise self._corrupt(f"tensor {name!r} ends at byte {8 + n + end} but the file has {size}")
+            out[name] = (dtype, 8 + n + start, shape)  # type: ignore[assignment]
+        return out
+
+    def frame(self, name: str, frame: int) -> torch.Tensor:
+        dtype, offset, (_, h, w) = self.tensors[name]
+        nbytes = h * w * dtype.itemsize
+        data = os.pread(self.fd, nbytes, offset + frame * nbytes)
+        if len(data) != nbytes:
+            raise self._corrupt("file shrank while being read")
+        return torch.frombuffer(bytearray(data), dtype=dtype).view(h, w).float()
+
+    def all(self, name: str) -> torch.Tensor:
+        dtype, offset, shape = self.tensors[name]
+        nbytes = shape[0] * shape[1] * shape[2] * dtype.itemsize
+        data = os.pread(self.fd, nbytes, offset) if nbytes else b""
+        if len(data) != nbytes:
+            raise self._corrupt("file shrank while being read")
+        return torch.frombuffer(bytearray(data), dtype=dtype).view(shape).float() if nbytes else torch.zeros(shape)
+
+    def close(self) -> None:
+        try:
+            os.close(self.fd)
+        except OSError:
+            pass
+
+
+class MaskStore:
+    """Read and write a mask store. Reads are per frame; up to ``open_files`` episode files stay open (LRU).
+
+    ``create=True`` (the single writer) also removes temporary files left by a writer that was killed.
+    """
+
+    def __init__(self, root: str | os.PathLike[str], *, create: bool = False, open_files: int = 64) -> None:
         self.root = Path(root)
         index = self.root / "index.json"
+        self._files: OrderedDict[int, _EpisodeFile] = OrderedDict()
+        self._open_files = max(1, int(open_files))
         if create:
-            self.root.mkdir(parents=True, exist_ok=True)
+            with storage_errors(self.root, "create the mask store"):
+                self.root.mkdir(parents=True, exist_ok=True)
+            remove_stale_temps(self.root, STALE_PREFIXES)
             if not index.exists():
                 self._index = {"format": FORMAT, "version": VERSION, "cameras": {}, "meta": {}}
                 self._write_index()
@@ -86,11 +175,11 @@ class MaskStore:
             raise MaskStoreError(f"{self.root} is not a mask store (no index.json); create one with MaskStore(path, create=True)")
         try:
             self._index = json.loads(index.read_text())
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise MaskStoreError(f"{index} is not valid JSON: {e}") from e
-        if self._index.get("format") != FORMAT:
+        if not isinstance(self._index, dict) or self._index.get("format") != FORMAT:
+            self._index = self._index if isinstance(self._index, dict) else {}
             raise MaskStoreError(f"{index} is not an afp mask store index (format={self._index.get('format')!r})")
-        self._cache: tuple[int, dict[str, torch.Tensor]] | None = None
 
     # -- metadata -------------------------------------------------------------------------------------
     @property
@@ -161,44 +250,65 @@ class MaskStore:
         if changed:
             self._write_index()
         path = self.episode_path(episode)
-        fd, tmp = tempfile.mkstemp(dir=self.root, prefix=f".{path.name}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            save_file(tensors, tmp, metadata={"episode": str(int(episode)), "n_frames": str(n_frames)})
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        if self._cache and self._cache[0] == episode:
-            self._cache = None
+        meta = {"episode": str(int(episode)), "n_frames": str(n_frames)}
+        atomic_write_with(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+        self._forget(int(episode))
 
     # -- reading --------------------------------------------------------------------------------------
-    def read_episode(self, episode: int) -> dict[str, torch.Tensor]:
-        """``{camera: [n_frames, H, W] float32}`` for one episode."""
-        if self._cache and self._cache[0] == episode:
-            return self._cache[1]
+    def _forget(self, episode: int) -> None:
+        f = self._files.pop(episode, None)
+        if f is not None:
+            f.close()
+
+    def _file(self, episode: int) -> _EpisodeFile:
+        f = self._files.get(episode)  # (inherited by forked loader workers: pread shares no file offset)
+        if f is not None:
+            self._files.move_to_end(episode)
+            return f
         path = self.episode_path(episode)
         if not path.exists():
             raise MaskStoreError(f"mask store {self.root} has no masks for episode {episode}")
-        try:
-            data = {k: v.float() for k, v in load_file(str(path)).items()}
-        except (SafetensorError, OSError, ValueError) as e:
-            raise MaskStoreError(f"{path} is corrupt or unreadable: {e}") from e
-        self._cache = (episode, data)
-        return data
+        f = _EpisodeFile(path)
+        self._files[episode] = f
+        while len(self._files) > self._open_files:
+            self._files.popitem(last=False)[1].close()
+        return f
+
+    def read_episode(self, episode: int) -> dict[str, torch.Tensor]:
+        """``{camera: [n_frames, H, W] float32}`` for one episode."""
+        f = self._file(int(episode))
+        return {name: f.all(name) for name in f.tensors}
 
     def get(self, episode: int, frame: int, camera: str) -> torch.Tensor:
-        """The ``[H, W]`` mask of one frame and camera."""
-        data = self.read_episode(int(episode))
+        """The ``[H, W]`` float32 mask of one frame and camera (one read of that frame's bytes)."""
+        f = self._file(int(episode))
         name = camera_short_name(camera)
-        if name not in data:
-            raise MaskStoreError(f"episode {episode} has no masks for camera {name!r} (has {sorted(data)})")
-        t = data[name]
-        if not 0 <= int(frame) < t.shape[0]:
-            raise MaskStoreError(f"episode {episode} camera {name!r}: frame {frame} out of range (0..{t.shape[0] - 1})")
-        return t[int(frame)]
+        if name not in f.tensors:
+            raise MaskStoreError(f"episode {episode} has no masks for camera {name!r} (has {sorted(f.tensors)})")
+        n = f.tensors[name][2][0]
+        if not 0 <= int(frame) < n:
+            raise MaskStoreError(f"episode {episode} camera {name!r}: frame {frame} out of range (0..{n - 1})")
+        return f.frame(name, int(frame))
 
     def iter_items(self) -> Iterable[tuple[int, str, torch.Tensor]]:
         for ep in self.episodes():
             for cam, t in self.read_episode(ep).items():
                 yield ep, cam, t
+
+    def close(self) -> None:
+        """Close the episode files kept open for reading."""
+        for f in self._files.values():
+            f.close()
+        self._files.clear()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+    def __getstate__(self) -> dict:
+        """Pickled (spawned loader workers) without the open files; they reopen on first read."""
+        state = self.__dict__.copy()
+        state["_files"] = OrderedDict()
+        return state
