@@ -166,3 +166,19 @@ def tiny_spec_from(options: Any) -> TinyPI05Spec:
     raise ValueError(f"policy.tiny must be true or a mapping of sizes, got {options!r}")
 
 
+
+
+def from_pretrained(path: str | Path, **kwargs: Any) -> Any:
+    """Load a saved *tiny* pi0.5 with LeRobot's ``PI05Policy.from_pretrained`` at the sizes saved beside it.
+
+    The loader ``describe()`` names for tiny builds: lerobot fixes pi0.5's sizes in code, so only the
+    construction needs afp; the weights, config and forward pass are LeRobot's. Real-size checkpoints load
+    with ``PI05Policy.from_pretrained`` alone.
+    """
+    from lerobot.policies.pi05.modeling_pi05 import PI05Policy
+
+    spec = load_tiny_sizes(path)
+    if spec is None:
+        raise FileNotFoundError(f"{path} has no {SIZES_FILE}: it is not a tiny pi0.5; use PI05Policy.from_pretrained")
+    with tiny_pi05(spec):
+        return PI05Policy.from_pretrained(str(path), **kwargs)

@@ -9,6 +9,7 @@ LeRobot alone as long as the folder exists (it is rebuilt identically on demand)
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -17,6 +18,9 @@ from pathlib import Path
 from typing import Any
 
 from afp.kit.tiny_tokenizer import spec_hash, tiny_cache_dir, write_tiny_tokenizer
+
+#: Written into a tiny SmolVLM folder with its sizes, so a policy built on it is known to be a tiny build.
+SIZES_FILE = "afp_tiny_smolvlm.json"
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,7 @@ def _write(folder: Path, spec: TinySmolVLMSpec) -> None:
         image_seq_len=spec.tokens_per_side**2,
     )
     processor.save_pretrained(folder)
+    (folder / SIZES_FILE).write_text(json.dumps(asdict(spec), indent=2))
 
 
 def tiny_smolvlm_dir(spec: TinySmolVLMSpec = TinySmolVLMSpec(), root: str | Path | None = None) -> Path:
@@ -98,6 +103,8 @@ def tiny_smolvlm_dir(spec: TinySmolVLMSpec = TinySmolVLMSpec(), root: str | Path
     root = Path(root) if root is not None else tiny_cache_dir()
     folder = root / f"smolvlm-{spec_hash(asdict(spec))}"
     if (folder / "processor_config.json").exists() and (folder / "config.json").exists():
+        if not (folder / SIZES_FILE).exists():  # written by an older afp: add the sizes
+            (folder / SIZES_FILE).write_text(json.dumps(asdict(spec), indent=2))
         return folder
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".smolvlm-", dir=root))
@@ -128,3 +135,24 @@ def tiny_smolvla_overrides(spec: TinySmolVLMSpec = TinySmolVLMSpec(), root: str 
         "num_steps": 2,
         "device": "cpu",
     }
+
+
+def tiny_spec_of(vlm_model_name: str | Path) -> TinySmolVLMSpec | None:
+    """The tiny sizes behind a SmolVLA config's ``vlm_model_name``, or None for a real VLM (e.g. a hub id)."""
+    file = Path(vlm_model_name) / SIZES_FILE
+    if not file.is_file():
+        return None
+    return TinySmolVLMSpec(**json.loads(file.read_text()))
+
+
+def tiny_spec_from(options: Any) -> TinySmolVLMSpec:
+    """``True`` -> default sizes; a mapping -> those fields overridden (``policy.tiny={text_layers: 2}``)."""
+    if options is True:
+        return TinySmolVLMSpec()
+    if isinstance(options, dict):
+        known = set(TinySmolVLMSpec.__dataclass_fields__)
+        bad = sorted(set(options) - known)
+        if bad:
+            raise ValueError(f"unknown tiny SmolVLM sizes {bad}; known: {sorted(known)}")
+        return TinySmolVLMSpec(**options)
+    raise ValueError(f"policy.tiny must be true or a mapping of sizes, got {options!r}")

@@ -1,4 +1,8 @@
-"""pi0.5 attention capture: equals an independent reference, bit-identical loss, restores gemma, checkpointing."""
+"""pi0.5 attention capture: equals an independent reference from gemma's own probabilities, nesting is
+refused, gradient checkpointing counts forward records only, layer selection, no extra saved tensors.
+
+(The generic contract checks -- loss and gradients identical with capture on/off, no patch left after an
+exception -- run for every adapter in afp.testing's contract suite.)"""
 
 from __future__ import annotations
 
@@ -68,35 +72,13 @@ def test_captured_abar_matches_reference_from_full_probabilities() -> None:
     assert torch.equal(out.action_loss.detach(), ref_loss)
 
 
-def test_action_loss_bit_identical_with_and_without_capture() -> None:
-    adapter, policy, _, batch = _setup()
-    params = [p for _, p in adapter.trainable_parameters(policy)]
-    torch.manual_seed(5)
-    plain = adapter.forward(policy, batch, capture=False)
-    torch.manual_seed(5)
-    captured = adapter.forward(policy, batch, capture=True)
-    assert torch.equal(plain.action_loss, captured.action_loss)
-    ga = torch.autograd.grad(plain.action_loss, params, allow_unused=True)
-    gb = torch.autograd.grad(captured.action_loss, params, allow_unused=True)
-    assert all((a is None and b is None) or torch.equal(a, b) for a, b in zip(ga, gb))
-
-
-def test_gemma_function_restored_after_an_exception_and_no_nesting() -> None:
+def test_nested_capture_is_refused_and_gemma_is_restored() -> None:
     adapter, policy, _, batch = _setup()
     original = modeling_gemma.eager_attention_forward
-    layer = policy.model.paligemma_with_expert.gemma_expert.model.layers[1].mlp
-    handle = layer.register_forward_hook(lambda *a: (_ for _ in ()).throw(RuntimeError("boom")))
-    try:
-        with pytest.raises(RuntimeError, match="boom"):
-            adapter.forward(policy, batch)
-    finally:
-        handle.remove()
-    assert modeling_gemma.eager_attention_forward is original
-    grid = adapter.token_grid(policy, batch)
-    with adapter._capture(policy, grid, batch):
+    with adapter.attention_capture(policy, batch):
         assert modeling_gemma.eager_attention_forward is not original
         with pytest.raises(RuntimeError, match="already active"):
-            with adapter._capture(policy, grid, batch):
+            with adapter.attention_capture(policy, batch):
                 pass
     assert modeling_gemma.eager_attention_forward is original
 

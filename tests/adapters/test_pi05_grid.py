@@ -31,7 +31,7 @@ def test_grid_sizes_and_offsets_match_the_prefix() -> None:
     tokens = torch.zeros(1, 5, dtype=torch.long)
     emb, _, _ = policy.model.embed_prefix(images, masks, tokens, torch.ones(1, 5, dtype=torch.bool))
     assert emb.shape[1] == grid.n_tokens + 5  # cameras then prompt, no state token
-    assert adapter.describe(policy)["tokens_per_camera"] == "4x4"
+    assert adapter.describe(policy).tokens_per_camera == {c: "4x4" for c in CAMERAS}
 
 
 def test_pooled_mask_is_zero_on_centred_padding_like_the_policys_own_fit() -> None:

@@ -47,10 +47,10 @@ def test_pi05_afp_forward_is_action_loss_plus_weighted_afp_loss() -> None:
     plain = {k: v for k, v in batch.items() if "afp_mask" not in k}
     grid = adapter.token_grid(policy, plain)
     torch.manual_seed(9)
-    with adapter._capture(policy, grid, plain) as probes:
+    with adapter.attention_capture(policy, plain) as rec:
         act, _ = PI05Policy.forward(policy, plain)
     w = pool_mask_to_grid(masks_of(batch, adapter.camera_keys(policy)), grid)
-    want = act + 2.0 * afp_loss(probes.mean(), w).loss
+    want = act + 2.0 * afp_loss(rec.attention, w).loss
     assert torch.allclose(loss, want, atol=1e-6) and info["afp_samples_used"] == 3
     loss.backward()
     assert policy.model.paligemma_with_expert.gemma_expert.model.layers[0].self_attn.q_proj.weight.grad is not None

@@ -74,5 +74,5 @@ def test_load_refuses_a_silently_random_initialised_policy(tmp_path: Path) -> No
     sizes = json.loads((out / SIZES_FILE).read_text())
     sizes["vlm_mlp"] = 48  # the checkpoint's MLPs no longer fit the model LeRobot builds
     (out / SIZES_FILE).write_text(json.dumps(sizes))
-    with pytest.raises(RuntimeError, match="were not loaded"):
+    with pytest.raises(RuntimeError, match=r"mlp\.\w+_proj\.weight' has shape \(\d+, \d+\) in the checkpoint"):
         adapter.load_policy(str(out))

@@ -1,4 +1,8 @@
-"""SmolVLA attention capture: equals an independent reference, leaves the loss bit-identical, cleans up."""
+"""SmolVLA attention capture: equals an independent reference from the host's own eager attention, the
+recording attention is the eager function, nesting is refused, layer selection, no extra saved tensors.
+
+(The generic contract checks -- loss and gradients identical with capture on/off, no patch left after an
+exception -- run for every adapter in afp.testing's contract suite.)"""
 
 from __future__ import annotations
 
@@ -10,7 +14,8 @@ import torch
 from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta, one_thread  # noqa: F401 (fixture)
 
 from afp.grounding import afp_loss, pool_mask_to_grid
-from afp_adapters.smolvla.adapter import PATCHED, SmolVLAAdapter, recording_eager_attention
+from afp_adapters.smolvla.adapter import SmolVLAAdapter
+from afp_adapters.smolvla.capture import PATCHED, recording_eager_attention
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -83,19 +88,6 @@ def test_captured_abar_matches_reference_from_full_probabilities() -> None:
     assert out.attention.requires_grad
 
 
-def test_action_loss_bit_identical_with_and_without_capture() -> None:
-    adapter, policy, batch = _setup()
-    torch.manual_seed(7)
-    plain = adapter.forward(policy, batch, capture=False)
-    torch.manual_seed(7)
-    captured = adapter.forward(policy, batch, capture=True)
-    assert plain.attention is None
-    assert torch.equal(plain.action_loss, captured.action_loss)
-    g_plain = torch.autograd.grad(plain.action_loss, [p for _, p in adapter.trainable_parameters(policy)])
-    g_capt = torch.autograd.grad(captured.action_loss, [p for _, p in adapter.trainable_parameters(policy)])
-    assert all(torch.equal(a, b) for a, b in zip(g_plain, g_capt))
-
-
 def test_recording_attention_is_the_eager_function() -> None:
     _, policy, _ = _setup()
     model = policy.model.vlm_with_expert
@@ -108,21 +100,24 @@ def test_recording_attention_is_the_eager_function() -> None:
     assert torch.equal(got, want) and len(seen) == 1 and seen[0].shape == (2, 4, 11, 11)
 
 
-def test_no_patch_left_behind_after_an_exception() -> None:
+def test_nested_capture_is_refused_and_the_patches_go_on_exit() -> None:
     adapter, policy, batch = _setup()
     model = policy.model.vlm_with_expert
-    handle = model.lm_expert.layers[2].mlp.register_forward_hook(lambda *a: (_ for _ in ()).throw(RuntimeError("boom")))
-    try:
-        with pytest.raises(RuntimeError, match="boom"):
-            adapter.forward(policy, batch)
-    finally:
-        handle.remove()
+    with adapter.attention_capture(policy, batch):
+        assert all(name in model.__dict__ for name in PATCHED)
+        with pytest.raises(RuntimeError, match="already active"):
+            adapter.attention_capture(policy, batch).__enter__()
     assert not any(name in model.__dict__ for name in PATCHED)
     assert model.get_attention_interface() == model.eager_attention_forward
-    with adapter._capture(policy, adapter.token_grid(policy, batch), batch):
-        with pytest.raises(RuntimeError, match="already active"):
-            adapter._capture(policy, adapter.token_grid(policy, batch), batch).__enter__()
-    assert not any(name in model.__dict__ for name in PATCHED)
+
+
+def test_reference_mode_agrees_with_the_fast_reduction() -> None:
+    adapter, policy, batch = _setup()
+    torch.manual_seed(1)
+    with adapter.attention_capture(policy, batch, reference=True) as rec:
+        policy.forward(dict(batch))
+    assert rec.layer_ids == [0, 1, 2, 3]
+    assert float((rec.attention.detach().double() - rec.reference_attention()).abs().max()) < 1e-6
 
 
 def test_afp_gradient_reaches_every_counted_expert_layer_and_layers_option() -> None:
@@ -155,7 +150,7 @@ def test_trainable_parameters_follow_the_policy_flags() -> None:
     assert any(".vlm.model.text_model.layers.0." in n for n in fnames)
     assert not any("vision_model" in n for n in fnames)
     assert not any(".text_model.layers.3." in n for n in fnames)  # lerobot freezes the last VLM layer
-    assert adapter.describe(full)["trainable_parameters"] == sum(p.numel() for n, p in full.named_parameters() if p.requires_grad)
+    assert adapter.describe(full).trainable_parameters == sum(p.numel() for n, p in full.named_parameters() if p.requires_grad)
 
 
 def _saved_bytes(fn) -> tuple[int, int]:

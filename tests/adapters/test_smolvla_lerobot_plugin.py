@@ -82,12 +82,11 @@ def _adapter_step(adapter, policy, batch):
     """SmolVLAAdapter.forward on the plugin policy, but through SmolVLA's own forward (no AFP term)."""
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    grid = adapter.token_grid(policy, batch)
-    with adapter._capture(policy, grid, batch) as probes:
+    with adapter.attention_capture(policy, _plain(batch)) as rec:
         loss, _ = SmolVLAPolicy.forward(policy, _plain(batch))
     from afp.protocol import AdapterOutput
 
-    return AdapterOutput(action_loss=loss, attention=probes.mean(), grid=grid)
+    return AdapterOutput(action_loss=loss, attention=rec.attention, grid=rec.grid)
 
 
 def test_lerobot_train_cli_trains_smolvla_afp_with_the_weighted_loss(tmp_path: Path) -> None:
