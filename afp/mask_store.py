@@ -30,6 +30,7 @@ import torch
 from safetensors.torch import save_file
 
 from afp.atomic import atomic_write_bytes, atomic_write_with, remove_stale_temps, storage_errors
+from afp.constants import MASK_PREFIX, camera_short_name, is_mask_key, mask_feature_key  # noqa: F401 (public here too)
 from afp.errors import UserError
 
 FORMAT = "afp-mask-store"
@@ -46,11 +47,6 @@ class MaskStoreError(UserError, RuntimeError):
 
 class CameraNameClash(UserError, ValueError):
     """Two dataset cameras map to one mask key, so their masks would silently overwrite each other."""
-
-
-def camera_short_name(key: str) -> str:
-    """``observation.images.top`` -> ``top`` (a bare name is returned unchanged)."""
-    return key.rsplit(".", 1)[-1]
 
 
 def short_camera_names(keys: Iterable[str]) -> dict[str, str]:
@@ -72,11 +68,6 @@ def short_camera_names(keys: Iterable[str]) -> dict[str, str]:
         owner.setdefault(name, key)
         out[key] = name
     return out
-
-
-def mask_feature_key(camera: str) -> str:
-    """The LeRobot dataset feature that holds a camera's mask: ``observation.afp_mask.<camera>``."""
-    return f"observation.afp_mask.{camera_short_name(camera)}"
 
 
 class _EpisodeFile:

@@ -20,16 +20,6 @@ __all__ = ["AfpTyper", "handle_user_errors", "is_user_error", "one_line", "user_
 
 F = TypeVar("F", bound=Callable[..., Any])
 
-# Error classes from modules whose errors do not derive from UserError yet (their owners are switching them);
-# looked up in sys.modules, so checking never imports anything: an error of a module not imported cannot occur.
-# Once every class below derives from UserError this table is redundant and can go.
-_USER_ERRORS_BY_MODULE: dict[str, tuple[str, ...]] = {
-    "afp.checkpoint": ("CheckpointError",),
-    "afp.mask_store": ("MaskStoreError",),
-    "afp.trainer": ("TrainingError",),
-}
-
-
 def _validation_error_class() -> type[BaseException] | None:
     pydantic = sys.modules.get("pydantic")
     return getattr(pydantic, "ValidationError", None) if pydantic is not None else None
@@ -42,12 +32,6 @@ def is_user_error(exc: BaseException) -> bool:
     validation = _validation_error_class()
     if validation is not None and isinstance(exc, validation):
         return True
-    for module_name, names in _USER_ERRORS_BY_MODULE.items():
-        module = sys.modules.get(module_name)
-        for name in names:
-            cls = getattr(module, name, None) if module is not None else None
-            if isinstance(cls, type) and isinstance(exc, cls):
-                return True
     return False
 
 

@@ -23,16 +23,12 @@ import contextlib
 import torch
 from torch import nn
 
+from afp.constants import MASK_PREFIX, camera_short_name, is_mask_key, mask_feature_key  # noqa: F401 (public here too)
 from afp.errors import UserError
 from afp.extras import require_package
 from afp.kit.base import AdapterBase
 from afp.kit.state import PolicyStates, unwrap_policy
 
-MASK_PREFIX = "observation.afp_mask."
-
-
-def is_mask_key(key: str) -> bool:
-    return key.startswith(MASK_PREFIX)
 
 
 def policy_features(dataset_features: Mapping[str, dict]) -> dict[str, Any]:

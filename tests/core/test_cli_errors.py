@@ -139,7 +139,7 @@ def test_sim_task_modules_must_import(monkeypatch):
 
 
 # Files whose owners switch them to afp.constants at merge; everything else in afp/ already uses it.
-_NOT_YET_SWITCHED = {"afp/constants.py", "afp/mask_store.py", "afp/lerobot_support.py"}
+_NOT_YET_SWITCHED = {"afp/constants.py"}
 
 
 def test_contract_strings_are_spelt_once():
@@ -168,11 +168,6 @@ def test_key_builders():
     assert is_mask_key("observation.afp_mask.top") and not is_mask_key("observation.images.top")
 
 
-# Error classes whose modules another engineer owns; they join UserError there (afp.cli.errors still maps them).
-_NOT_YET_USER_ERRORS = {"afp/checkpoint.py:CheckpointError", "afp/mask_store.py:MaskStoreError",
-                        "afp/trainer.py:TrainingError"}
-
-
 def test_every_error_class_derives_from_user_error():
     """Every ``class ...Error`` in afp has UserError (or another afp error) among its bases, and no name repeats."""
     classes: dict[str, tuple[str, list[str]]] = {}
@@ -192,4 +187,4 @@ def test_every_error_class_derives_from_user_error():
                 good.add(name)
                 changed = True
     bad = sorted(f"{rel}:{name}" for name, (rel, _) in classes.items() if name not in good)
-    assert set(bad) <= _NOT_YET_USER_ERRORS, bad
+    assert not bad, bad
