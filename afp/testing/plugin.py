@@ -48,11 +48,13 @@ def contract_items(session: pytest.Session, config: pytest.Config) -> Iterable[p
         return []
     from afp.plugins import UnknownAdapterError, get_spec
 
+    resolved = []
     for name in names:
         try:
-            get_spec(name)
+            resolved.append(get_spec(name).name)  # aliases name the same adapter: one set of items
         except UnknownAdapterError as e:
             raise pytest.UsageError(f"--afp-adapter {name}: {e} (is its plugin installed in this environment?)") from e
+    names = list(dict.fromkeys(resolved))
     workdir = _workdir(config)
     items = [ContractItem.from_parent(session, name=f"afp-suite[{name}-{check}]",
                                       nodeid=f"afp.testing::afp-suite[{name}-{check}]",
