@@ -84,7 +84,8 @@ def check_cmd(
     name: Annotated[str, typer.Argument(help="Adapter name (built-in or from an installed plugin).")],
     json_out: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")] = False,
     only: Annotated[list[str] | None, typer.Option("--check", help="Run only this check (repeatable).")] = None,
-    workdir: Annotated[Path | None, typer.Option("--workdir", help="Keep the tiny case here (default: a temporary folder).")] = None,
+    workdir: Annotated[Path | None, typer.Option(
+        "--workdir", help="Keep the tiny case here (default: a temporary folder).")] = None,
 ) -> None:
     """Run afp's adapter contract suite on the adapter's tiny build: exit 0 when every check passes, 1 otherwise."""
     from afp.testing.contract import CHECKS, describe_check, run_contract

@@ -300,7 +300,8 @@ def check_abar_range(case: ContractCase) -> str:
               "or image tokens are counted twice")
     if float(mass.min()) <= 0:
         _fail("a sample's a-bar is all zero: no image-key attention was recorded for it")
-    return f"{cap.n_layers} layers, values in [{lo:.2e}, {hi:.2e}], row mass in [{float(mass.min()):.4f}, {float(mass.max()):.4f}]"
+    return (f"{cap.n_layers} layers, values in [{lo:.2e}, {hi:.2e}], "
+            f"row mass in [{float(mass.min()):.4f}, {float(mass.max()):.4f}]")
 
 
 def check_abar_reference(case: ContractCase) -> str:
@@ -388,7 +389,8 @@ def _state_snapshot(policy: nn.Module) -> dict[str, Any]:
     classes: set[type] = set()
     for name, m in policy.named_modules():
         d = vars(m)
-        snap[f"module {name or '<root>'} hooks"] = {k: len(v) for k, v in d.items() if k.endswith("hooks") and isinstance(v, dict)}
+        snap[f"module {name or '<root>'} hooks"] = {k: len(v) for k, v in d.items()
+                                                    if k.endswith("hooks") and isinstance(v, dict)}
         snap[f"module {name or '<root>'} attributes"] = {k: id(v) if callable(v) else "-" for k, v in d.items()}
         snap[f"module {name or '<root>'} parameters"] = {k: id(v) for k, v in m._parameters.items()}
         classes.update(c for c in type(m).__mro__ if c is not object)
@@ -504,13 +506,15 @@ def check_save_reload(case: ContractCase) -> str:
     block = not info.loader_needs_afp
     env = {**os.environ, "HF_HUB_OFFLINE": os.environ.get("HF_HUB_OFFLINE", "1")}
     try:
-        r = subprocess.run([sys.executable, "-c", _RELOAD_SCRIPT, info.loader, str(folder), str(out), "1" if block else "0"],
-                           capture_output=True, text=True, timeout=RELOAD_TIMEOUT_S, cwd=case.workdir, env=env)
+        r = subprocess.run([sys.executable, "-c", _RELOAD_SCRIPT, info.loader, str(folder), str(out), str(int(block))],
+                           capture_output=True, text=True, timeout=RELOAD_TIMEOUT_S, cwd=case.workdir, env=env,
+                           check=False)
     except subprocess.TimeoutExpired:
         _fail(f"reloading with {info.loader} took longer than {RELOAD_TIMEOUT_S} s")
     if r.returncode != 0:
         last = [ln for ln in r.stderr.strip().splitlines() if ln.strip()][-1:] or ["(no output)"]
-        _fail(f"{info.loader}({folder.name}) failed in a fresh process{' with afp blocked' if block else ''}: {last[0]}")
+        blocked = " with afp blocked" if block else ""
+        _fail(f"{info.loader}({folder.name}) failed in a fresh process{blocked}: {last[0]}")
     report = json.loads(r.stdout.strip().splitlines()[-1])
     if block and report["afp_modules"]:
         _fail(f"the loader imported afp modules although loader_needs_afp is False: {report['afp_modules'][:3]}")
@@ -525,7 +529,8 @@ def check_save_reload(case: ContractCase) -> str:
         if v.shape != w.shape or v.dtype != w.dtype:
             _fail(f"reloaded {k} is {w.dtype} {tuple(w.shape)}, saved {v.dtype} {tuple(v.shape)}")
         if not torch.equal(v, w):
-            _fail(f"reloaded {k} differs from the saved policy's (max diff {float((v.double() - w.double()).abs().max()):.3e})")
+            diff = float((v.double() - w.double()).abs().max())
+            _fail(f"reloaded {k} differs from the saved policy's (max diff {diff:.3e})")
     return (f"{info.loader} -> {report['type']}, {len(saved)} tensors equal"
             + (" (afp imports blocked)" if block else " (loader needs afp)"))
 

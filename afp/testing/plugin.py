@@ -89,6 +89,6 @@ class ContractItem(pytest.Item):
         return str(super().repr_failure(excinfo, style=style))
 
     def reportinfo(self) -> tuple[Path, int | None, str]:
-        import afp.testing.contract as contract
+        from afp.testing import contract
 
         return Path(contract.__file__), None, f"afp contract: {self.adapter_name} {self.check}"

@@ -114,7 +114,7 @@ class LoaderNeedsAfp(ACTAdapter):
         return super().describe(policy).model_copy(update={"loader": "afp.kit.lerobot:load_native_policy"})
 
 
-class ProtocolV1(object):
+class ProtocolV1:
     """A protocol-v1 adapter: forward returns AdapterOutput, describe a dict, no attention_capture."""
 
     name = "act"
@@ -189,7 +189,7 @@ def _pytest(args: list[str], cwd: Path, timeout: int = 600) -> subprocess.Comple
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
            "HF_HUB_OFFLINE": "1"}
     return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *args], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)
+                          capture_output=True, text=True, timeout=timeout, check=False)
 
 
 def test_plugin_is_not_loaded_unless_asked(tmp_path: Path) -> None:
@@ -243,7 +243,9 @@ def test_plugin_from_a_conftest_runs_and_reports_a_failure_in_one_line(tmp_path:
     assert r.returncode == 1 and "1 failed, 1 passed, 14 deselected" in out, out
     assert "FAILED afp.testing::afp-suite[act-leaky-cleanup_on_error]" in out
     # the failure section is the check's one-line reason, not a traceback through the suite
-    section = out.split("afp-suite[act-leaky-cleanup_on_error] _", 1)[1].split("\n", 1)[1].lstrip()
+    lines = out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("_") and "afp contract: act-leaky cleanup_on_error" in ln)
+    section = "\n".join(lines[head + 1:]).lstrip()
     assert section.startswith("act-leaky cleanup_on_error: hooks or patches survive an exception after a forward "
                               "pass: module model.decoder.layers.0.multihead_attn hooks: _forward_pre_hooks"), out
     assert "Traceback" not in out
