@@ -113,7 +113,7 @@ def test_info_of_a_protocol_v1_adapter_goes_through_adapter_info() -> None:
     assert r.exit_code == 0, r.output
     info = AdapterInfo.model_validate(json.loads(r.stdout))
     assert info.protocol_version == 1 and info.policy_class == "example.Policy"
-    assert info.attention == "not described (protocol v1 adapter)" and info.extra == {"layers_counted": 3}
+    assert info.attention == "not described (protocol v1 adapter)" and info.extra == {"policy": "example.Policy", "layers_counted": 3}
 
 
 def test_list_json_keeps_its_fields() -> None:
