@@ -61,6 +61,9 @@ def storage_errors(path: Path | str, what: str = "write") -> Iterator[None]:
         if code in _UNWRITABLE:
             raise UnwritableError(f"cannot {what} {path}: the folder is not writable ({os.strerror(code)}); "
                                   "fix its permissions or choose another output folder") from e
+        if code == errno.ENOTDIR:
+            raise UnwritableError(f"cannot {what} {path}: part of the path is a file, not a folder; "
+                                  "choose another output folder") from e
         raise
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from safetensors.torch import load_file
+from safetensors.torch import load_file, save_file
 
 from afp.checkpoint import CheckpointError, has_checkpoints, latest_checkpoint, load_checkpoint, save_checkpoint
 from afp.config import load_config
@@ -178,3 +178,54 @@ def test_saving_after_a_fallback_drops_the_abandoned_later_checkpoints(tmp_path)
     assert (ckpts / "latest").read_text() == "step_00000002"
     state = json.loads((ckpts / "step_00000002" / "state.json").read_text())
     assert set(state["files"]) == {"trainable.safetensors", "optimizer.safetensors", "rng.safetensors"}
+
+
+def _tree(root: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_disk_full_during_a_checkpoint_save_keeps_the_previous_checkpoint(tmp_path, monkeypatch):
+    import errno
+
+    from afp.atomic import DiskFullError
+
+    named, opt = _linear_checkpoints(tmp_path, [1])
+    before = _tree(tmp_path)
+    real_save = save_file
+
+    def full_after_weights(tensors, filename, metadata=None):
+        if filename.endswith("optimizer.safetensors"):  # the weights went through, then the disk filled up
+            Path(filename).write_bytes(b"\0" * 10)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_save(tensors, filename, metadata=metadata)
+
+    monkeypatch.setattr("afp.checkpoint.save_file", full_after_weights)
+    with pytest.raises(DiskFullError, match="no space left on the device to write a checkpoint in") as e:
+        save_checkpoint(tmp_path, step=2, named_params=named, optimizer=opt, scheduler=None, config={}, fp="fp")
+    assert "\n" not in str(e.value)
+    assert _tree(tmp_path) == before  # no temporary folder, latest still step 1
+    monkeypatch.undo()
+    assert latest_checkpoint(tmp_path) == tmp_path / "checkpoints" / "step_00000001"
+
+
+def test_an_output_folder_under_a_file_is_refused_before_anything_is_written(toy_dataset, tmp_path):
+    from afp.errors import UserError
+
+    (tmp_path / "taken").write_text("a file")
+    with pytest.raises(UserError, match="part of the path is a file"):
+        finetune(_cfg(toy_dataset, tmp_path / "taken" / "run"), progress=False)
+    assert _tree(tmp_path) == {"taken": b"a file"}
+
+
+def test_first_signal_asks_to_stop_a_second_one_acts_at_once():
+    from afp.trainer import _StopSignals
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with _StopSignals() as stop:
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.01)
+        assert stop.signum == signal.SIGTERM
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(0.01)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
