@@ -267,7 +267,8 @@ class MaskStore:
             return f
         path = self.episode_path(episode)
         if not path.exists():
-            raise MaskStoreError(f"mask store {self.root} has no masks for episode {episode}")
+            raise MaskStoreError(f"mask store {self.root} has no masks for episode {episode}: it is incomplete or was "
+                                 "made for another dataset; run `afp masks predict` for this dataset")
         f = _EpisodeFile(path)
         self._files[episode] = f
         while len(self._files) > self._open_files:
@@ -287,8 +288,32 @@ class MaskStore:
             raise MaskStoreError(f"episode {episode} has no masks for camera {name!r} (has {sorted(f.tensors)})")
         n = f.tensors[name][2][0]
         if not 0 <= int(frame) < n:
-            raise MaskStoreError(f"episode {episode} camera {name!r}: frame {frame} out of range (0..{n - 1})")
+            raise MaskStoreError(f"episode {episode} camera {name!r}: frame {frame} out of range (0..{n - 1}); the "
+                                 "store was made for another dataset or episode length")
         return f.frame(name, int(frame))
+
+    def check_matches(self, episode_lengths: Mapping[int, int], cameras: Iterable[str]) -> None:
+        """Refuse a store made for another dataset: every episode must exist with its frame count per camera.
+
+        One header read per episode file (no mask data), so it is cheap enough to run before training.
+        """
+        names = sorted(set(short_camera_names(cameras).values()))
+        problems: list[str] = []
+        for ep, n in sorted(episode_lengths.items()):
+            if not self.has_episode(ep):
+                problems.append(f"episode {ep} missing")
+                continue
+            f = self._file(int(ep))
+            for name in names:
+                if name not in f.tensors:
+                    problems.append(f"episode {ep} has no camera {name!r}")
+                elif f.tensors[name][2][0] != n:
+                    problems.append(f"episode {ep} camera {name!r} has {f.tensors[name][2][0]} frames, the dataset {n}")
+            if len(problems) >= 3:
+                break
+        if problems:
+            raise MaskStoreError(f"mask store {self.root} does not match the dataset ({'; '.join(problems[:3])}); "
+                                 "it was made for another dataset: run `afp masks predict` for this one")
 
     def iter_items(self) -> Iterable[tuple[int, str, torch.Tensor]]:
         for ep in self.episodes():

@@ -179,3 +179,29 @@ def test_the_writer_removes_temporaries_left_by_a_killed_writer(tmp_path):
     assert len(list((tmp_path / "m").glob(".*"))) == 2
     MaskStore(tmp_path / "m", create=True)
     assert not list((tmp_path / "m").glob(".*")) and MaskStore(tmp_path / "m").episodes() == [0]
+
+
+def test_a_store_for_another_dataset_is_refused_up_front(tmp_path):
+    s, truth = _store_with(tmp_path, n_episodes=2)  # episode 0: 7 frames, episode 1: 8 frames
+    s.check_matches({0: 7, 1: 8}, ["observation.images.top", "wrist"])
+    for lengths, cams, match in [({0: 7, 1: 9}, ["top"], "episode 1 camera 'top' has 8 frames, the dataset 9"),
+                                 ({0: 7, 5: 3}, ["top"], "episode 5 missing"),
+                                 ({0: 7}, ["front"], "no camera 'front'")]:
+        with pytest.raises(MaskStoreError, match=match) as e:
+            s.check_matches(lengths, cams)
+        assert isinstance(e.value, UserError) and "another dataset" in str(e.value)
+
+
+def test_nan_in_a_store_written_by_something_else_stops_at_pooling(tmp_path):
+    from afp import pool_mask_to_grid
+    from afp.grounding import MaskError
+    from afp.protocol import TokenGrid, ViewGrid
+
+    s = MaskStore(tmp_path / "m", create=True)
+    bad = torch.rand(3, 4, 4, dtype=torch.float16)
+    bad[1, 2, 2] = float("nan")
+    save_file({"top": bad}, str(s.episode_path(0)))
+    m = s.get(0, 1, "top")
+    grid = TokenGrid((ViewGrid("observation.images.top", 0, 2, 2),))
+    with pytest.raises(MaskError, match="'observation.images.top' contains NaN"):
+        pool_mask_to_grid({"observation.images.top": m[None]}, grid)
