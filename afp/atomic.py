@@ -53,7 +53,7 @@ def storage_errors(path: Path | str, what: str = "write") -> Iterator[None]:
         yield
     except StorageError:
         raise
-    except Exception as e:  # noqa: BLE001 - re-raised unchanged unless it is a storage problem
+    except Exception as e:  # re-raised unchanged unless it is a storage problem
         code = _errno_of(e)
         if code in _DISK_FULL:
             raise DiskFullError(f"no space left on the device to {what} {path}: free some space or choose "

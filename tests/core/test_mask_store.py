@@ -172,7 +172,7 @@ def test_a_real_enospc_from_dev_full_becomes_a_disk_full_user_error():
 
 
 def test_the_writer_removes_temporaries_left_by_a_killed_writer(tmp_path):
-    s, _ = _store_with(tmp_path, n_episodes=1)
+    _store_with(tmp_path, n_episodes=1)
     (tmp_path / "m" / ".episode_000001.safetensors.k2j3.tmp").write_bytes(b"\0" * 64)
     (tmp_path / "m" / ".index.json.x1.tmp").write_text("{")
     MaskStore(tmp_path / "m")  # a reader leaves them (a writer may be running)
@@ -182,7 +182,7 @@ def test_the_writer_removes_temporaries_left_by_a_killed_writer(tmp_path):
 
 
 def test_a_store_for_another_dataset_is_refused_up_front(tmp_path):
-    s, truth = _store_with(tmp_path, n_episodes=2)  # episode 0: 7 frames, episode 1: 8 frames
+    s, _ = _store_with(tmp_path, n_episodes=2)  # episode 0: 7 frames, episode 1: 8 frames
     s.check_matches({0: 7, 1: 8}, ["observation.images.top", "wrist"])
     for lengths, cams, match in [({0: 7, 1: 9}, ["top"], "episode 1 camera 'top' has 8 frames, the dataset 9"),
                                  ({0: 7, 5: 3}, ["top"], "episode 5 missing"),
