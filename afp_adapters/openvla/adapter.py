@@ -118,7 +118,7 @@ class OpenVLAAdapter(AdapterBase):
 
         model, tokenizer = build_tiny_openvla(seed=int(opts.get("seed", 0)))
         model = model.to(self._dtype(opts))
-        return self._wrap(model, tokenizer, dataset_meta, None, None, opts, tiny=True)
+        return self.wrap_model(model, tokenizer, dataset_meta, options=opts, tiny=True)
 
     def load_policy(self, path: str, dataset_meta: Any | None = None, **kwargs: Any) -> nn.Module:
         """A base checkpoint (fresh LoRA), or a folder written by :meth:`save_policy` (its LoRA, to continue)."""
@@ -137,7 +137,7 @@ class OpenVLAAdapter(AdapterBase):
             model = checkpoint.load_remote_code_model(str(folder), dtype=self._dtype(opts))
         else:
             model = checkpoint.load_native(folder, dtype=self._dtype(opts))
-        return self._wrap(model, tokenizer, dataset_meta, folder, folder, opts, tiny=False)
+        return self.wrap_model(model, tokenizer, dataset_meta, base=folder, options=opts)
 
     def _load_saved(self, folder: Path, dataset_meta: Any | None, opts: dict[str, Any]) -> nn.Module:
         from peft import PeftModel
@@ -191,8 +191,14 @@ class OpenVLAAdapter(AdapterBase):
                          target_modules="all-linear", init_lora_weights="gaussian")
         return get_peft_model(model, cfg)
 
-    def _wrap(self, model: nn.Module, tokenizer: Any, dataset_meta: Any, base: Path | None, source: Path | None,
-              opts: Mapping[str, Any], *, tiny: bool) -> nn.Module:
+    def wrap_model(self, model: nn.Module, tokenizer: Any, dataset_meta: Any, *, base: Path | None = None,
+                   options: Mapping[str, Any] | None = None, tiny: bool = False) -> nn.Module:
+        """Fresh LoRA on an OpenVLA model built or loaded elsewhere, set up for ``dataset_meta``.
+
+        ``base`` is the checkpoint folder the model came from (its tokenizer/processor files and, unless
+        ``merge_lora``, the base the saved LoRA refers to); None for a model built in memory.
+        """
+        opts = self._options(options)
         features = dict(getattr(dataset_meta, "features", {}) or {})
         available = [k for k in features if k.startswith(IMAGE_PREFIX)]
         cams = list(opts.get("cameras") or available)
@@ -204,7 +210,7 @@ class OpenVLAAdapter(AdapterBase):
         action_dim = action_dim_of(features)
         lo, hi = action_bounds(getattr(dataset_meta, "stats", None), action_dim)
         fields = fields_of(model)
-        means, stds = image_stats(fields, source)
+        means, stds = image_stats(fields, base)
         r = int(opts.get("lora_r", 32))
         settings = OpenVLASettings(
             camera_keys=cams, base_path=str(base.resolve()) if base is not None else None,

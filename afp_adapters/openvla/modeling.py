@@ -351,6 +351,31 @@ class OpenVLAForActionPrediction(_pretrained_model_base()):  # type: ignore[misc
         return model
 
     @classmethod
+    def random_init(cls, fields: Mapping[str, Any], *, timm_overrides: Sequence[Mapping[str, Any]] | None = None,
+                    std: float = 0.02) -> "OpenVLAForActionPrediction":
+        """Random weights at full width, initialised once (no per-layer default init followed by a re-init).
+
+        For real-width checks without a download: matrices ``N(0, std)``, biases 0, norm scales 1, LayerScale
+        1e-5 (DINOv2's ``init_values``); Llama's rotary buffers are rebuilt from the config.
+        """
+        model = cls.from_config_fields(fields, timm_overrides=timm_overrides, meta=True)
+        model.to_empty(device="cpu")
+        with torch.no_grad():
+            for name, p in model.named_parameters():
+                leaf = name.rsplit(".", 1)[-1]
+                if leaf == "bias":
+                    p.zero_()
+                elif leaf == "gamma":
+                    p.fill_(1e-5)
+                elif p.dim() == 1:
+                    p.fill_(1.0)
+                else:
+                    p.normal_(0.0, std)
+        inner = model.language_model.model
+        inner.rotary_emb = type(inner.rotary_emb)(config=model.config.text_config, device=torch.device("cpu"))
+        return model
+
+    @classmethod
     def from_pretrained(cls, path: str | Path, *args: Any, dtype: torch.dtype | str | None = None,
                         device: str | torch.device = "cpu", **kwargs: Any) -> "OpenVLAForActionPrediction":  # type: ignore[override]
         """Load a folder in the openvla-7b layout, or one afp saved (merged weights or LoRA over a base)."""
