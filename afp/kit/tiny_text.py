@@ -10,7 +10,7 @@ from __future__ import annotations
 import string
 from typing import Any
 
-__all__ = ["make_tiny_tokenizer", "TINY_SPECIAL_TOKENS"]
+__all__ = ["TINY_SPECIAL_TOKENS", "make_tiny_tokenizer"]
 
 #: ``<unk> <s> </s> <pad>`` at ids 0..3, as in Llama-2's tokenizer plus OpenVLA's pad token.
 TINY_SPECIAL_TOKENS: tuple[str, ...] = ("<unk>", "<s>", "</s>", "<pad>")
@@ -18,7 +18,14 @@ TINY_SPECIAL_TOKENS: tuple[str, ...] = ("<unk>", "<s>", "</s>", "<pad>")
 
 def make_tiny_tokenizer(vocab_size: int | None = None) -> Any:
     """A ``PreTrainedTokenizerFast``: specials + printable ASCII + placeholders (BOS prepended on encode)."""
-    from tokenizers import Regex, Tokenizer, decoders, models, pre_tokenizers, processors
+    from tokenizers import (
+        Regex,
+        Tokenizer,
+        decoders,
+        models,
+        pre_tokenizers,
+        processors,
+    )
     from transformers import PreTrainedTokenizerFast
 
     chars = list(dict.fromkeys(string.printable))

@@ -22,9 +22,10 @@ classes instead, for checkpoints afp does not know (that needs the checkpoint's 
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, ContextManager, Mapping
+from typing import Any, ContextManager
 
 import torch
 from torch import nn

@@ -13,14 +13,22 @@ from __future__ import annotations
 
 import contextlib
 import sys
-from typing import Any, Iterator, Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import torch
 from torch import nn
 
-from afp.kit import AttentionRecord, causal_row_mask, forward_hooks, forward_pre_hooks, in_backward, outside_checkpoint
+from afp.kit import (
+    AttentionRecord,
+    causal_row_mask,
+    forward_hooks,
+    forward_pre_hooks,
+    in_backward,
+    outside_checkpoint,
+)
 
-__all__ = ["llama_capture", "apply_rotary"]
+__all__ = ["apply_rotary", "llama_capture"]
 
 
 def apply_rotary(attn: nn.Module, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
@@ -60,7 +68,7 @@ def llama_capture(attentions: Sequence[tuple[int, nn.Module]], rows: torch.Tenso
 
 def _hook_one(stack: contextlib.ExitStack, rec: AttentionRecord, layer_id: int, attn: nn.Module,
               rows: torch.Tensor, key_padding: torch.Tensor) -> None:
-    head_dim = int(getattr(attn, "head_dim"))
+    head_dim = int(attn.head_dim)
     cache: dict[str, Any] = {}
 
     def on_q(_m: nn.Module, _inp: Any, out: torch.Tensor) -> None:

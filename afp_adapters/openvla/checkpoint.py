@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any
 
 import torch
 from torch import nn
@@ -30,8 +31,18 @@ from afp_adapters.openvla.modeling import (
     to_module_name,
 )
 
-__all__ = ["load_native", "save_native", "load_remote_code_model", "resolve_checkpoint", "read_fields",
-           "weight_names", "is_openvla_layout", "load_tokenizer", "DEFAULT_MAX_SHARD_BYTES", "resolve_dtype"]
+__all__ = [
+    "DEFAULT_MAX_SHARD_BYTES",
+    "is_openvla_layout",
+    "load_native",
+    "load_remote_code_model",
+    "load_tokenizer",
+    "read_fields",
+    "resolve_checkpoint",
+    "resolve_dtype",
+    "save_native",
+    "weight_names",
+]
 
 INDEX_FILE = "model.safetensors.index.json"
 SINGLE_FILE = "model.safetensors"
@@ -51,7 +62,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
 
     try:
         return Path(snapshot_download(str(path)))
-    except Exception as e:  # noqa: BLE001 - offline, unknown repo, auth: all mean "cannot get it"
+    except Exception as e:
         raise UserError(f"--pretrained {path!r}: cannot fetch it from the hub ({type(e).__name__}: {e}); "
                         "download it first (huggingface-cli download) and pass the folder") from e
 

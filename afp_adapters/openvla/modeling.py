@@ -22,8 +22,9 @@ weights are assigned, so a 7B checkpoint never exists twice in memory.
 from __future__ import annotations
 
 import json
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -32,8 +33,15 @@ from torch import nn
 from afp.kit import UserError
 
 __all__ = [
-    "OpenVLAConfig", "OpenVLAForActionPrediction", "PrismaticVisionBackbone", "PrismaticProjector",
-    "CheckpointLayoutError", "TINY_TIMM_MODELS", "IGNORE_INDEX", "to_checkpoint_name", "to_module_name",
+    "IGNORE_INDEX",
+    "TINY_TIMM_MODELS",
+    "CheckpointLayoutError",
+    "OpenVLAConfig",
+    "OpenVLAForActionPrediction",
+    "PrismaticProjector",
+    "PrismaticVisionBackbone",
+    "to_checkpoint_name",
+    "to_module_name",
 ]
 
 IGNORE_INDEX = -100
@@ -113,7 +121,7 @@ class OpenVLAConfig(_config_base()):  # type: ignore[misc]
         super().__init__(pad_token_id=pad_token_id, **kwargs)
 
     @classmethod
-    def from_fields(cls, fields: Mapping[str, Any]) -> "OpenVLAConfig":
+    def from_fields(cls, fields: Mapping[str, Any]) -> OpenVLAConfig:
         """From a ``config.json`` dict; names the missing OpenVLA field when there is one."""
         missing = [f for f in REQUIRED_FIELDS if f not in fields]
         if missing:
@@ -339,7 +347,7 @@ class OpenVLAForActionPrediction(_pretrained_model_base()):  # type: ignore[misc
     # -- loading and saving ---------------------------------------------------------------------------
     @classmethod
     def from_config_fields(cls, fields: Mapping[str, Any], *, timm_overrides: Sequence[Mapping[str, Any]] | None = None,
-                           meta: bool = False) -> "OpenVLAForActionPrediction":
+                           meta: bool = False) -> OpenVLAForActionPrediction:
         """A randomly initialised model (or an empty one on the meta device) for a ``config.json`` dict."""
         config = OpenVLAConfig.from_fields(fields)
         if meta:
@@ -352,7 +360,7 @@ class OpenVLAForActionPrediction(_pretrained_model_base()):  # type: ignore[misc
 
     @classmethod
     def random_init(cls, fields: Mapping[str, Any], *, timm_overrides: Sequence[Mapping[str, Any]] | None = None,
-                    std: float = 0.02) -> "OpenVLAForActionPrediction":
+                    std: float = 0.02) -> OpenVLAForActionPrediction:
         """Random weights at full width, initialised once (no per-layer default init followed by a re-init).
 
         For real-width checks without a download: matrices ``N(0, std)``, biases 0, norm scales 1, LayerScale
@@ -377,7 +385,7 @@ class OpenVLAForActionPrediction(_pretrained_model_base()):  # type: ignore[misc
 
     @classmethod
     def from_pretrained(cls, path: str | Path, *args: Any, dtype: torch.dtype | str | None = None,
-                        device: str | torch.device = "cpu", **kwargs: Any) -> "OpenVLAForActionPrediction":  # type: ignore[override]
+                        device: str | torch.device = "cpu", **kwargs: Any) -> OpenVLAForActionPrediction:  # type: ignore[override]
         """Load a folder in the openvla-7b layout, or one afp saved (merged weights or LoRA over a base)."""
         from afp_adapters.openvla import checkpoint
 

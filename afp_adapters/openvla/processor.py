@@ -17,17 +17,27 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 
 from afp.kit import ImageFit, UserError
 
-__all__ = ["PROMPT_TEMPLATE", "ActionTokenizer", "OpenVLASettings", "OpenVLAProcessor", "image_stats",
-           "action_bounds", "IGNORE_INDEX", "IMAGE_PREFIX", "norm_stats_entry"]
+__all__ = [
+    "IGNORE_INDEX",
+    "IMAGE_PREFIX",
+    "PROMPT_TEMPLATE",
+    "ActionTokenizer",
+    "OpenVLAProcessor",
+    "OpenVLASettings",
+    "action_bounds",
+    "image_stats",
+    "norm_stats_entry",
+]
 
 IGNORE_INDEX = -100
 PROMPT_TEMPLATE = "In: What action should the robot take to {instruction}?\nOut: "

@@ -18,8 +18,14 @@ import torch
 from afp.kit.tiny_text import make_tiny_tokenizer
 from afp_adapters.openvla.modeling import OpenVLAForActionPrediction
 
-__all__ = ["TINY_FIELDS", "tiny_fields", "build_tiny_openvla", "write_tiny_checkpoint", "make_tiny_tokenizer",
-           "TINY_PREPROCESSOR"]
+__all__ = [
+    "TINY_FIELDS",
+    "TINY_PREPROCESSOR",
+    "build_tiny_openvla",
+    "make_tiny_tokenizer",
+    "tiny_fields",
+    "write_tiny_checkpoint",
+]
 
 #: config.json of the tiny build (the openvla-7b field names; text_config.vocab_size is filled per tokenizer).
 TINY_FIELDS: dict[str, Any] = {

@@ -103,7 +103,10 @@ def _names_shapes(folder: Path) -> dict[str, tuple[int, ...]]:
 
 
 def test_native_load_consumes_every_tensor_in_the_checkpoint_layout(layout):
-    from afp_adapters.openvla.modeling import OpenVLAForActionPrediction, to_checkpoint_name
+    from afp_adapters.openvla.modeling import (
+        OpenVLAForActionPrediction,
+        to_checkpoint_name,
+    )
 
     folder, tensors = layout
     model = OpenVLAForActionPrediction.from_pretrained(folder)
@@ -257,3 +260,24 @@ def test_finetune_without_a_checkpoint_stops_and_names_the_fix(tmp_path):
     assert "--pretrained" in message and "policy.tiny=true" in message, message
     if res.exception is not None and not isinstance(res.exception, SystemExit):
         assert isinstance(res.exception, UserError)
+
+
+def test_finetune_cli_with_merge_lora_writes_the_original_layout(layout, tmp_path):
+    """The CLI route to merged weights (policy.path, since the trainer gives load_policy no options yet)."""
+    from typer.testing import CliRunner
+
+    from afp.cli.main import app
+    from afp_adapters.openvla.modeling import OpenVLAForActionPrediction
+
+    folder, tensors = layout
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, [
+        "finetune", "--adapter", "openvla", "--dataset", str(toy_dataset()), "--masks", "feature",
+        "--output-dir", str(out), "--steps", "1", "--batch-size", "1", "--no-progress",
+        "--set", f"policy.path={folder}", "--set", "policy.merge_lora=true"])
+    assert res.exit_code == 0, (res.output, res.exception)
+    saved = out / "policy"
+    assert _names_shapes(saved) == {k: tuple(v.shape) for k, v in tensors.items()}
+    assert not (saved / "adapter_model.safetensors").exists()
+    model = OpenVLAForActionPrediction.from_pretrained(saved)
+    assert toy_meta().repo_id in model.config.norm_stats

@@ -19,7 +19,6 @@ from family_fixtures import raw_batch, toy_meta
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp.pcgrad import afp_backward
 
-
 LLAMA2_7B = {"model_type": "llama", "hidden_size": 4096, "intermediate_size": 11008, "num_attention_heads": 32,
              "num_key_value_heads": 32, "max_position_embeddings": 2048, "rms_norm_eps": 1e-6, "rope_theta": 10000.0,
              "bos_token_id": 1, "eos_token_id": 2, "pad_token_id": 32000, "tie_word_embeddings": False,
