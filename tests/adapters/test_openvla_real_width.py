@@ -75,3 +75,27 @@ def test_real_width_grid_reference_and_one_afp_pcgrad_step():
     elapsed = time.perf_counter() - t0
     print(f"openvla real width: a-bar vs float64 {diff:.2g}, cosine {stats.cosine:.3f}, {elapsed:.1f}s")
     assert moved and torch.isfinite(loss) and torch.isfinite(gl.loss)
+
+
+# openvla/openvla-7b at revision 47a0ec7fc4ec123775a391911046cf33cf9ed83f: 982 tensors in its three safetensors
+# shards; sha256 of the sorted "name [shape]" lines of their headers (as recorded publicly; not downloaded here).
+RELEASED_TENSORS = 982
+RELEASED_INVENTORY_SHA256 = "99212ba7b2a20bff01a94924f778724810deca58ecd0cfc4beddd9b81bd1398f"
+
+
+def test_full_size_model_has_the_released_checkpoints_tensor_names_and_shapes():
+    """All 32 layers and 24/27 tower blocks, on the meta device (no memory): what the native loader expects
+    is exactly the released checkpoint's tensor inventory (so loading it consumes every tensor)."""
+    import hashlib
+
+    from afp_adapters.openvla.modeling import OpenVLAForActionPrediction, to_checkpoint_name
+
+    text = {**LLAMA2_7B, "num_hidden_layers": 32, "vocab_size": 32064}
+    model = OpenVLAForActionPrediction.from_config_fields({**OPENVLA_7B, "text_config": text}, meta=True)
+    inventory = {to_checkpoint_name(k): list(v.shape) for k, v in model.state_dict().items()}
+    assert len(inventory) == RELEASED_TENSORS
+    assert inventory["vision_backbone.featurizer.blocks.23.ls1.scale_factor"] == [1024]
+    assert inventory["language_model.lm_head.weight"] == [32064, 4096]
+    assert model.vocab_size == 32000
+    lines = "\n".join(f"{name} {shape}" for name, shape in sorted(inventory.items()))
+    assert hashlib.sha256(lines.encode()).hexdigest() == RELEASED_INVENTORY_SHA256
