@@ -110,7 +110,11 @@ class OpenVLAConfig(_config_base()):  # type: ignore[misc]
         self.n_action_bins = int(n_action_bins)
         self.norm_stats = dict(norm_stats) if norm_stats else None
         tc = dict(text_config or {})
-        tc.pop("model_type", None)
+        kind = tc.pop("model_type", None)
+        if kind not in (None, "llama"):
+            raise CheckpointLayoutError(
+                f"config.json: text_config.model_type is {kind!r}; afp's native OpenVLA runs Llama backbones only "
+                "(pass --set policy.remote_code=true for this checkpoint, in its own pinned environment)")
         tc.setdefault("pad_token_id", pad_token_id)
         self.text_config = LlamaConfig(**tc)
         n = 2 if self.use_fused_vision_backbone else 1

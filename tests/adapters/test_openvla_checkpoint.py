@@ -133,7 +133,8 @@ def test_a_missing_or_unexpected_tensor_is_named(layout, tmp_path):
 
     folder, _ = layout
     for case, victim in (("missing", "vision_backbone.fused_featurizer.blocks.1.attn.qkv.weight"),
-                         ("unexpected", "vision_backbone.featurizer.blocks.9.ls1.scale_factor")):
+                         ("unexpected", "vision_backbone.featurizer.blocks.9.ls1.scale_factor"),
+                         ("misshaped", "projector.fc3.bias")):
         bad = tmp_path / case
         shutil.copytree(folder, bad)
         index = json.loads((bad / "model.safetensors.index.json").read_text())
@@ -142,13 +143,22 @@ def test_a_missing_or_unexpected_tensor_is_named(layout, tmp_path):
         if case == "missing":
             sd.pop(victim)
             index["weight_map"].pop(victim)
-        else:
+        elif case == "unexpected":
             sd[victim] = torch.ones(32)
             index["weight_map"][victim] = shard.name
+        else:
+            sd[victim] = torch.zeros(63)
         save_file(sd, str(shard))
         (bad / "model.safetensors.index.json").write_text(json.dumps(index))
         with pytest.raises(UserError, match=victim.replace(".", r"\.")):
             OpenVLAForActionPrediction.from_pretrained(bad)
+    qwen = tmp_path / "qwen"
+    shutil.copytree(folder, qwen)
+    fields = json.loads((qwen / "config.json").read_text())
+    fields["text_config"]["model_type"] = "qwen2"
+    (qwen / "config.json").write_text(json.dumps(fields))
+    with pytest.raises(UserError, match="Llama backbones only.*remote_code"):
+        OpenVLAForActionPrediction.from_pretrained(qwen)
 
 
 def test_finetune_cli_from_the_layout_saves_a_folder_that_predicts_actions(layout, tmp_path):
