@@ -14,8 +14,9 @@ BUILTIN_ADAPTERS: list[dict[str, Any]] = [
     {"name": "act", "factory": "afp_adapters.act.adapter:ACTAdapter", "extra": "lerobot", "aliases": ("lerobot-act",),
      "description": "LeRobot ACT: decoder action queries cross-attending to ResNet image tokens (the demo's policy)"},
     {"name": "openvla", "factory": "afp_adapters.openvla.adapter:OpenVLAAdapter", "extra": "openvla",
-     "description": "OpenVLA (HF remote code, trust_remote_code) with PEFT LoRA: action-token rows over 16x16 "
-                    "image tokens per camera, read by the attention probe (tiny offline build: no policy.path)"},
+     "description": "OpenVLA (openvla-7b layout, afp's native model: timm ViTs + transformers Llama) with PEFT LoRA: "
+                    "action-token rows over 16x16 image tokens per camera, read by the attention probe "
+                    "(--pretrained DIR, or policy.tiny=true for the offline tiny build)"},
     {"name": "fastwam", "factory": "afp_adapters.fastwam.adapter:FastWAMAdapter", "extra": "lerobot",
      "description": "LeRobot FastWAM (Wan2.2 video expert + action expert, MoT): action rows over the first "
                     "latent frame's tokens at MoTLayer._mixed_attention (tiny offline build: policy.tiny=true)"},
