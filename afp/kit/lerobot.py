@@ -326,9 +326,6 @@ def to_device(batch: Mapping[str, Any], device: torch.device | str) -> dict[str,
 
 EMPTY_CAMERA_MARK = ".empty_camera_"
 
-#: afp-side options of ``build_policy`` / ``load_policy`` that are not fields of the LeRobot config.
-LOAD_OPTIONS = ("device", "resume", "rename_map", "config_overrides", "verify", "revision")
-
 
 class LeRobotAdapter(AdapterBase):
     """Protocol-v2 base for LeRobot policies; subclasses set ``name``/``policy_type`` and write the grid and capture.

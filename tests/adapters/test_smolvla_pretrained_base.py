@@ -172,3 +172,27 @@ def test_hub_ids_are_checked_through_the_cached_file(tmp_path: Path, monkeypatch
     monkeypatch.setattr(hc, "HF_HUB_OFFLINE", True)
     with pytest.raises(CheckpointMismatchError, match=rf"missing tensor '{name}'"):
         SmolVLAAdapter().load_policy("local/smolvla_base", toy_meta(), device="cpu")
+
+
+def test_afp_finetune_from_the_base_trains_and_saves_the_dataset_statistics(tmp_path: Path) -> None:
+    """``afp finetune --pretrained BASE``: the trainer's load is the adapter's, so the run normalises with the
+    dataset's statistics and its saved policy carries them (not the base's)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from typer.testing import CliRunner
+
+    from afp.cli.main import app
+    from vla_fixtures import toy_dataset
+
+    out = tmp_path / "run"
+    args = ["finetune", "--adapter", "smolvla", "--pretrained", str(_base_dir()), "--dataset", str(toy_dataset()),
+            "--output-dir", str(out), "--steps", "2", "--batch-size", "2", "--seed", "0", "--no-progress",
+            "--set", "afp.lam=1.0", "--set", "afp.mode=pcgrad", "--set", "log_every=1", "--set", "save_every=2"]
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output[-3000:]
+    saved = out / "policy"
+    cfg = PreTrainedConfig.from_pretrained(str(saved))
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(saved))
+    _assert_holds(pre, "normalizer_processor", toy_meta())
+    _assert_holds(post, "unnormalizer_processor", toy_meta(), keys=("action",))
+    assert step_of(pre, "device_processor").device == "cpu"
