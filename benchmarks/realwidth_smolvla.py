@@ -127,7 +127,7 @@ def main() -> None:
             [str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])})
         if proc.returncode != 0:
             sys.exit(f"{mode} run failed:\n{proc.stderr[-3000:]}")
-        results[mode] = json.loads(next(l for l in proc.stdout.splitlines() if l.startswith("RESULT="))[7:])
+        results[mode] = json.loads(next(line for line in proc.stdout.splitlines() if line.startswith("RESULT="))[7:])
     d, a = results["direct"], results["afp"]
     print(f"SmolVLA at smolvla_base width, {args.text_layers} text / {args.vision_layers} vision layers, batch 1, "
           f"{args.threads} threads; {d['params'] / 1e6:.1f}M parameters ({d['trainable'] / 1e6:.1f}M trainable)")

@@ -15,10 +15,9 @@ functions only.
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterable, Mapping
-
-import contextlib
 
 import torch
 from torch import nn
@@ -77,6 +76,10 @@ def model_file_of(path: str | Path, revision: str | None = None) -> Path:
     return Path(hf_hub_download(str(path), "model.safetensors", revision=revision))
 
 
+#: Tensor-name prefixes of the normalisers older LeRobot versions kept inside the model (now processors).
+LEGACY_NORMALISER_PREFIXES = ("normalize_inputs.", "normalize_targets.", "unnormalize_outputs.")
+
+
 def verify_checkpoint_tensors(
     policy: nn.Module,
     path: str | Path,
@@ -124,6 +127,13 @@ def verify_checkpoint_tensors(
                 got = state[k].detach().cpu()
                 if not torch.equal(f.get_tensor(source[k]).to(got.dtype), got):
                     problems.append(f"tensor {k!r} does not hold the checkpoint's values (the load did not run)")
+    legacy = [n for n in unexpected if n.startswith(LEGACY_NORMALISER_PREFIXES)]
+    if legacy:
+        raise CheckpointMismatchError(
+            f"{path} is a pre-processor-pipeline LeRobot checkpoint (its weights hold normaliser buffers such as "
+            f"{legacy[0]!r}); convert it once with `python -m lerobot.processor.migrate_policy_normalization "
+            f"--pretrained-path {path} --output-dir <new folder>` and load the new folder"
+        )
     if problems:
         more = f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""
         raise CheckpointMismatchError(

@@ -13,8 +13,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-
-from vla_fixtures import CAMERAS, masks_of, raw_batch, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import CAMERAS, masks_of, one_thread, raw_batch, toy_meta  # noqa: F401 (fixture)
 
 from afp import afp_backward, afp_loss, pool_mask_to_grid
 

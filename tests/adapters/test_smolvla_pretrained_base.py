@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
-
-from vla_fixtures import raw_batch, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import one_thread, raw_batch, toy_meta  # noqa: F401 (fixture)
 
 from afp.errors import UserError
 from afp.kit.lerobot import CheckpointMismatchError, step_of
@@ -155,6 +154,14 @@ def test_a_base_with_an_unexpected_tensor_is_refused_with_its_name(tmp_path: Pat
         SmolVLAAdapter().load_policy(str(broken), toy_meta(), device="cpu")
 
 
+def test_a_checkpoint_with_old_normaliser_buffers_is_told_to_migrate(tmp_path: Path) -> None:
+    """Pre-0.4 LeRobot checkpoints kept the normalisers in the weights; lerobot ships a migration for them."""
+    old = _edited_copy(tmp_path, lambda t: t.__setitem__("normalize_inputs.buffer_observation_state.mean",
+                                                        torch.zeros(2)))
+    with pytest.raises(CheckpointMismatchError, match="migrate_policy_normalization --pretrained-path"):
+        SmolVLAAdapter().load_policy(str(old), toy_meta(), device="cpu")
+
+
 def test_hub_ids_are_checked_through_the_cached_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A hub id resolves to the cached snapshot (offline here) and is verified like a local folder."""
     import shutil
@@ -180,9 +187,9 @@ def test_afp_finetune_from_the_base_trains_and_saves_the_dataset_statistics(tmp_
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import make_pre_post_processors
     from typer.testing import CliRunner
+    from vla_fixtures import toy_dataset
 
     from afp.cli.main import app
-    from vla_fixtures import toy_dataset
 
     out = tmp_path / "run"
     args = ["finetune", "--adapter", "smolvla", "--pretrained", str(_base_dir()), "--dataset", str(toy_dataset()),
