@@ -26,9 +26,23 @@ from typing import Any, Callable, ContextManager, Iterable, Mapping
 import torch
 from torch import nn
 
-from afp.kit import AdapterInfo, AttentionRecord, ImageFit, TokenGrid, ViewGrid, recording, requires_grad_any, unwrap_policy
+from afp.kit import (
+    AdapterInfo,
+    AttentionRecord,
+    ImageFit,
+    TokenGrid,
+    ViewGrid,
+    recording,
+    requires_grad_any,
+    unwrap_policy,
+)
 from afp.kit.lerobot import LeRobotAdapter
-from afp_adapters.pi05.capture import expert_layers_of, paligemma_with_expert, pi05_recorder, vlm_layers
+from afp_adapters.pi05.capture import (
+    expert_layers_of,
+    paligemma_with_expert,
+    pi05_recorder,
+    vlm_layers,
+)
 
 
 class _Name(str):
@@ -53,7 +67,11 @@ class PI05Adapter(LeRobotAdapter):
         tiny = overrides.pop("tiny", None)
         if not tiny:
             return overrides, contextlib.nullcontext(), None
-        from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides, tiny_spec_from
+        from afp_adapters.pi05.tiny import (
+            tiny_pi05,
+            tiny_pi05_overrides,
+            tiny_spec_from,
+        )
 
         spec = tiny_spec_from(tiny)
         return {**tiny_pi05_overrides(spec), **overrides}, tiny_pi05(spec), spec

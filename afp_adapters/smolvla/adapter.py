@@ -26,9 +26,22 @@ from typing import Any, ContextManager, Mapping
 
 from torch import nn
 
-from afp.kit import AdapterInfo, AttentionRecord, ImageFit, TokenGrid, ViewGrid, recording, requires_grad_any, unwrap_policy
+from afp.kit import (
+    AdapterInfo,
+    AttentionRecord,
+    ImageFit,
+    TokenGrid,
+    ViewGrid,
+    recording,
+    requires_grad_any,
+    unwrap_policy,
+)
 from afp.kit.lerobot import LeRobotAdapter
-from afp_adapters.smolvla.capture import expert_layers, smolvla_recorder, vlm_with_expert
+from afp_adapters.smolvla.capture import (
+    expert_layers,
+    smolvla_recorder,
+    vlm_with_expert,
+)
 
 
 class SmolVLAAdapter(LeRobotAdapter):
