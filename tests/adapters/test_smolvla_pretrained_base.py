@@ -154,6 +154,20 @@ def test_a_base_with_an_unexpected_tensor_is_refused_with_its_name(tmp_path: Pat
         SmolVLAAdapter().load_policy(str(broken), toy_meta(), device="cpu")
 
 
+def test_a_load_that_left_random_weights_is_caught_by_the_value_check() -> None:
+    """What pi0.5's from_pretrained does on a failed load (names and shapes agree, values are the init)."""
+    from afp.kit.lerobot import verify_checkpoint_tensors
+
+    policy = SmolVLAAdapter().load_policy(str(_base_dir()), toy_meta(), device="cpu")
+    verify_checkpoint_tensors(policy, _base_dir())  # a real load passes
+    with torch.no_grad():
+        for p in policy.parameters():
+            if p.dim() >= 2:
+                p.normal_()
+    with pytest.raises(CheckpointMismatchError, match="does not hold the checkpoint's values"):
+        verify_checkpoint_tensors(policy, _base_dir())
+
+
 def test_a_checkpoint_with_old_normaliser_buffers_is_told_to_migrate(tmp_path: Path) -> None:
     """Pre-0.4 LeRobot checkpoints kept the normalisers in the weights; lerobot ships a migration for them."""
     old = _edited_copy(tmp_path, lambda t: t.__setitem__("normalize_inputs.buffer_observation_state.mean",
