@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
-
-from vla_fixtures import raw_batch, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import one_thread, raw_batch, toy_meta  # noqa: F401 (fixture)
 
 from afp.errors import UserError
 from afp.kit.lerobot import CheckpointMismatchError, step_of
@@ -155,6 +154,28 @@ def test_a_base_with_an_unexpected_tensor_is_refused_with_its_name(tmp_path: Pat
         SmolVLAAdapter().load_policy(str(broken), toy_meta(), device="cpu")
 
 
+def test_a_load_that_left_random_weights_is_caught_by_the_value_check() -> None:
+    """What pi0.5's from_pretrained does on a failed load (names and shapes agree, values are the init)."""
+    from afp.kit.lerobot import verify_checkpoint_tensors
+
+    policy = SmolVLAAdapter().load_policy(str(_base_dir()), toy_meta(), device="cpu")
+    verify_checkpoint_tensors(policy, _base_dir())  # a real load passes
+    with torch.no_grad():
+        for p in policy.parameters():
+            if p.dim() >= 2:
+                p.normal_()
+    with pytest.raises(CheckpointMismatchError, match="does not hold the checkpoint's values"):
+        verify_checkpoint_tensors(policy, _base_dir())
+
+
+def test_a_checkpoint_with_old_normaliser_buffers_is_told_to_migrate(tmp_path: Path) -> None:
+    """Pre-0.4 LeRobot checkpoints kept the normalisers in the weights; lerobot ships a migration for them."""
+    old = _edited_copy(tmp_path, lambda t: t.__setitem__("normalize_inputs.buffer_observation_state.mean",
+                                                        torch.zeros(2)))
+    with pytest.raises(CheckpointMismatchError, match="migrate_policy_normalization --pretrained-path"):
+        SmolVLAAdapter().load_policy(str(old), toy_meta(), device="cpu")
+
+
 def test_hub_ids_are_checked_through_the_cached_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A hub id resolves to the cached snapshot (offline here) and is verified like a local folder."""
     import shutil
@@ -172,3 +193,27 @@ def test_hub_ids_are_checked_through_the_cached_file(tmp_path: Path, monkeypatch
     monkeypatch.setattr(hc, "HF_HUB_OFFLINE", True)
     with pytest.raises(CheckpointMismatchError, match=rf"missing tensor '{name}'"):
         SmolVLAAdapter().load_policy("local/smolvla_base", toy_meta(), device="cpu")
+
+
+def test_afp_finetune_from_the_base_trains_and_saves_the_dataset_statistics(tmp_path: Path) -> None:
+    """``afp finetune --pretrained BASE``: the trainer's load is the adapter's, so the run normalises with the
+    dataset's statistics and its saved policy carries them (not the base's)."""
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_pre_post_processors
+    from typer.testing import CliRunner
+    from vla_fixtures import toy_dataset
+
+    from afp.cli.main import app
+
+    out = tmp_path / "run"
+    args = ["finetune", "--adapter", "smolvla", "--pretrained", str(_base_dir()), "--dataset", str(toy_dataset()),
+            "--output-dir", str(out), "--steps", "2", "--batch-size", "2", "--seed", "0", "--no-progress",
+            "--set", "afp.lam=1.0", "--set", "afp.mode=pcgrad", "--set", "log_every=1", "--set", "save_every=2"]
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    assert result.exit_code == 0, result.output[-3000:]
+    saved = out / "policy"
+    cfg = PreTrainedConfig.from_pretrained(str(saved))
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(saved))
+    _assert_holds(pre, "normalizer_processor", toy_meta())
+    _assert_holds(post, "unnormalizer_processor", toy_meta(), keys=("action",))
+    assert step_of(pre, "device_processor").device == "cpu"
