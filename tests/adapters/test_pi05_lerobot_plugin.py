@@ -1,9 +1,7 @@
-"""``pi05_afp`` through LeRobot's own factory: masks stay out of the inputs, forward adds ``afp_lam * L_AFP``."""
+"""``pi05_afp`` (the installed integrations/lerobot-train package) through LeRobot's own factory: masks stay out
+of the inputs, forward adds ``afp_lam * L_AFP``."""
 
 from __future__ import annotations
-
-import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,13 +10,9 @@ from vla_fixtures import masks_of, toy_dataset, toy_meta, one_thread  # noqa: F4
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
-PLUGIN_SRC = Path(__file__).resolve().parents[2] / "plugins" / "lerobot-policy-afp" / "src"
-
 
 def test_pi05_afp_forward_is_action_loss_plus_weighted_afp_loss() -> None:
-    if str(PLUGIN_SRC) not in sys.path:
-        sys.path.insert(0, str(PLUGIN_SRC))
-    import lerobot_policy_afp  # noqa: F401 - registers smolvla_afp / pi05_afp, as lerobot's plugin import does
+    import lerobot_policy_afp  # noqa: F401 - the installed package; registers smolvla_afp / pi05_afp, as lerobot's plugin import does
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import make_policy, make_policy_config, make_pre_post_processors
@@ -45,12 +39,11 @@ def test_pi05_afp_forward_is_action_loss_plus_weighted_afp_loss() -> None:
     loss, info = policy.forward(dict(batch))
     adapter = PI05Adapter()
     plain = {k: v for k, v in batch.items() if "afp_mask" not in k}
-    grid = adapter.token_grid(policy, plain)
     torch.manual_seed(9)
-    with adapter._capture(policy, grid, plain) as probes:
+    with adapter.attention_capture(policy, plain) as rec:
         act, _ = PI05Policy.forward(policy, plain)
-    w = pool_mask_to_grid(masks_of(batch, adapter.camera_keys(policy)), grid)
-    want = act + 2.0 * afp_loss(probes.mean(), w).loss
+    w = pool_mask_to_grid(masks_of(batch, adapter.camera_keys(policy)), rec.grid)
+    want = act + 2.0 * afp_loss(rec.attention, w).loss
     assert torch.allclose(loss, want, atol=1e-6) and info["afp_samples_used"] == 3
     loss.backward()
     assert policy.model.paligemma_with_expert.gemma_expert.model.layers[0].self_attn.q_proj.weight.grad is not None

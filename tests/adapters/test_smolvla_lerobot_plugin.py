@@ -1,8 +1,10 @@
-"""The ``lerobot_policy_afp`` plugin: LeRobot discovers ``smolvla_afp`` by its own convention and the policy's
-training forward returns ``L_act + afp_lam * L_AFP`` with the adapter's a-bar (weighted form; PCGrad needs afp)."""
+"""The ``lerobot_policy_afp`` plugin (integrations/lerobot-train, installed with ``pip install -e``): LeRobot
+discovers ``smolvla_afp`` by its own convention and the policy's training forward returns
+``L_act + afp_lam * L_AFP`` with the adapter's a-bar (weighted form; PCGrad needs afp)."""
 
 from __future__ import annotations
 
+import importlib.metadata
 import sys
 from pathlib import Path
 
@@ -11,19 +13,7 @@ import torch
 
 from vla_fixtures import ONE_THREAD_ENV, masks_of, toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
 
-PLUGIN_SRC = Path(__file__).resolve().parents[2] / "plugins" / "lerobot-policy-afp" / "src"
-
 pytestmark = pytest.mark.usefixtures("one_thread")
-
-
-def _make_discoverable(tmp: Path) -> None:
-    """What ``pip install plugins/lerobot-policy-afp`` leaves behind: the module and its dist-info."""
-    info = tmp / "lerobot_policy_afp-0.1.0.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: lerobot_policy_afp\nVersion: 0.1.0\n")
-    for p in (str(PLUGIN_SRC), str(tmp)):
-        if p not in sys.path:
-            sys.path.insert(0, p)
 
 
 def test_lerobot_discovers_smolvla_afp_and_its_forward_adds_the_weighted_afp_loss(tmp_path: Path) -> None:
@@ -38,7 +28,14 @@ def test_lerobot_discovers_smolvla_afp_and_its_forward_adds_the_weighted_afp_los
     from afp_adapters.smolvla.adapter import SmolVLAAdapter
     from afp_adapters.smolvla.tiny import tiny_smolvla_overrides
 
-    _make_discoverable(tmp_path / "site")
+    import lerobot_policy_afp
+
+    dist = importlib.metadata.distribution("lerobot_policy_afp")  # installed, as a user installs it
+    assert dist.metadata["Name"].startswith("lerobot_policy_")  # the prefix LeRobot's discovery looks for
+    here = Path(__file__).resolve().parents[2] / "integrations" / "lerobot-train" / "src"
+    assert Path(lerobot_policy_afp.__file__).resolve().is_relative_to(here), (
+        f"lerobot_policy_afp is installed from {lerobot_policy_afp.__file__}, not this tree: "
+        "pip install --no-deps -e integrations/lerobot-train")
     register_third_party_plugins()  # what lerobot-train runs first
     assert "smolvla_afp" in PreTrainedConfig.get_known_choices() and "pi05_afp" in PreTrainedConfig.get_known_choices()
     assert get_policy_class("smolvla_afp").__name__ == "SmolVLAAFPPolicy"
@@ -82,26 +79,22 @@ def _adapter_step(adapter, policy, batch):
     """SmolVLAAdapter.forward on the plugin policy, but through SmolVLA's own forward (no AFP term)."""
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
 
-    grid = adapter.token_grid(policy, batch)
-    with adapter._capture(policy, grid, batch) as probes:
-        loss, _ = SmolVLAPolicy.forward(policy, _plain(batch))
     from afp.protocol import AdapterOutput
 
-    return AdapterOutput(action_loss=loss, attention=probes.mean(), grid=grid)
+    plain = _plain(batch)
+    with adapter.attention_capture(policy, plain) as rec:
+        loss, _ = SmolVLAPolicy.forward(policy, plain)
+    return AdapterOutput(action_loss=loss, attention=rec.attention, grid=rec.grid)
 
 
 def test_lerobot_train_cli_trains_smolvla_afp_with_the_weighted_loss(tmp_path: Path) -> None:
-    """The real ``lerobot-train`` entry point, two steps, with the plugin installed the way pip would."""
+    """The real ``lerobot-train`` entry point, two steps, finding the installed plugin by itself."""
     import os
     import re
     import subprocess
 
     from afp_adapters.smolvla.tiny import tiny_smolvla_overrides
 
-    site = tmp_path / "site"
-    info = site / "lerobot_policy_afp-0.1.0.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: lerobot_policy_afp\nVersion: 0.1.0\n")
     o = tiny_smolvla_overrides()
     policy = {
         "type": "smolvla_afp", "vlm_model_name": o["vlm_model_name"], "load_vlm_weights": "false",
@@ -113,7 +106,7 @@ def test_lerobot_train_cli_trains_smolvla_afp_with_the_weighted_loss(tmp_path: P
             f"--dataset.root={toy_dataset()}", *[f"--policy.{k}={v}" for k, v in policy.items()],
             "--steps=2", "--batch_size=2", "--num_workers=0", "--log_freq=1", "--save_checkpoint=false",
             "--wandb.enable=false", f"--output_dir={tmp_path / 'out'}"]
-    env = {**os.environ, **ONE_THREAD_ENV, "PYTHONPATH": os.pathsep.join([str(PLUGIN_SRC), str(site), os.environ.get("PYTHONPATH", "")])}
+    env = {**os.environ, **ONE_THREAD_ENV}
     proc = subprocess.run(args, capture_output=True, text=True, timeout=600, env=env)
     log = proc.stdout + proc.stderr
     assert proc.returncode == 0, log[-4000:]

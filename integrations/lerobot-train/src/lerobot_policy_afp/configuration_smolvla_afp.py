@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
 
-from lerobot_policy_afp._afp_fields import AFPOptions
+from lerobot_policy_afp.afp_fields import AFPOptions
 
 
 @PreTrainedConfig.register_subclass("smolvla_afp")

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.policies.pi05.configuration_pi05 import PI05Config
 
-from lerobot_policy_afp._afp_fields import AFPOptions
+from lerobot_policy_afp.afp_fields import AFPOptions
 
 
 @PreTrainedConfig.register_subclass("pi05_afp")
