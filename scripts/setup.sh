@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up afp in ./.venv from the package registries only: system packages (apt, when root), Python 3.12 venv,
-# afp with all extras, the example ACT plugin, and robosuite without its numpy<2 'mink' pin (see DESIGN.md).
+# afp with all extras, the example pi0 plugin, the lerobot-train integration, and robosuite without its numpy<2 'mink' pin (see DESIGN.md).
 # Idempotent: a second run only checks. Usage: scripts/setup.sh [--dev]
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,16 +30,19 @@ if [ ! -x .venv/bin/python ]; then
 fi
 . .venv/bin/activate
 export PIP_DISABLE_PIP_VERSION_CHECK=1
-stamp=.venv/.afp-setup-$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -c1-16)
+stamp=.venv/.afp-setup-$(cat pyproject.toml plugins/afp-adapter-pi0/pyproject.toml integrations/lerobot-train/pyproject.toml \
+  scripts/setup.sh | sha256sum | cut -c1-16)
 if [ ! -f "$stamp" ]; then
-  echo "[setup] installing afp[all,dev] and the example ACT plugin (first run: a few minutes)"
+  echo "[setup] installing afp[all,dev], the example pi0 plugin and the lerobot-train integration (first run: a few minutes)"
   python -m pip install -q --upgrade pip
-  python -m pip install -q -e ".[all,dev]"
+  # plugins/afp-adapter-pi0: the worked third-party afp adapter (entry point "pi0");
+  # integrations/lerobot-train: the LeRobot plugin lerobot_policy_afp (policy types smolvla_afp / pi05_afp).
+  python -m pip install -q -e ".[all,dev]" -e plugins/afp-adapter-pi0 -e integrations/lerobot-train
   # robosuite 1.5.2 pins mink==0.0.5 -> numpy<2, which clashes with lerobot's numpy>=2; robosuite runs on numpy 2.2
   # without mink (only its optional whole-body IK uses it), so install it without dependencies.
   python -m pip install -q --no-deps "robosuite==1.5.2"
   rm -f .venv/.afp-setup-*
   touch "$stamp"
 fi
-python -c "import afp, lerobot, robosuite" 2>/dev/null || { echo "[setup] import check failed" >&2; exit 1; }
+python -c "import afp, lerobot, robosuite, afp_adapter_pi0, lerobot_policy_afp" 2>/dev/null || { echo "[setup] import check failed" >&2; exit 1; }
 echo "[setup] ready: $(python --version), afp $(python -c 'import afp; print(afp.__version__)')"
