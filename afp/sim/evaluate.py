@@ -71,15 +71,50 @@ def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu") -> LoadedP
     return LoadedPolicy(policy, pre, post, cfg, torch.device(device))
 
 
-# Adapters whose checkpoints are LeRobot policies load through LeRobot itself.
-LEROBOT_ADAPTERS = ("lerobot", "act", "smolvla", "pi05", "pi0", "fastwam")
+#: ``--adapter lerobot``: any checkpoint in LeRobot's format, whichever policy wrote it (the CLI's default).
+LEROBOT_FORMAT = "lerobot"
+
+
+def checkpoint_format(name: str) -> str:
+    """The checkpoint format the adapter registered as ``name`` declares (``AdapterInfo.checkpoint_format``)."""
+    from afp.plugins import get_adapter
+    from afp.protocol import adapter_info
+
+    return adapter_info(get_adapter(name)).checkpoint_format
+
+
+def lerobot_adapters() -> list[str]:
+    """Registered adapters whose checkpoints are LeRobot policies (adapters unusable here are left out)."""
+    from afp.plugins import list_adapters
+
+    out = []
+    for name in list_adapters():
+        try:
+            if checkpoint_format(name) == LEROBOT_FORMAT:
+                out.append(name)
+        except Exception:  # noqa: BLE001 - a missing extra or a broken plugin: it cannot be evaluated here anyway
+            continue
+    return out
 
 
 def loader_for_adapter(name: str) -> Callable[[str | Path], LoadedPolicy]:
-    key = name.strip().lower()
-    if key in LEROBOT_ADAPTERS:
+    """How ``afp sim eval`` loads a checkpoint of adapter ``name``: read from its declared checkpoint format,
+    never from a list of names, so a third-party adapter with LeRobot checkpoints is evaluated the same way."""
+    from afp.plugins import AdapterUnavailableError, UnknownAdapterError
+
+    key = name.strip()
+    if key.lower() == LEROBOT_FORMAT:
         return load_policy_for_eval
-    raise EvalError(f"adapter {name!r} has no evaluation loader; adapters with LeRobot checkpoints: {', '.join(LEROBOT_ADAPTERS)}")
+    try:
+        fmt = checkpoint_format(key)
+    except (UnknownAdapterError, AdapterUnavailableError) as e:
+        problem = str(e)
+    else:
+        if fmt == LEROBOT_FORMAT:
+            return load_policy_for_eval
+        problem = f"adapter {key!r} saves {fmt!r} checkpoints, and afp sim eval loads LeRobot checkpoints only"
+    raise EvalError(f"{problem}; adapters with LeRobot checkpoints: {', '.join(lerobot_adapters()) or '(none installed)'} "
+                    f"(or --adapter {LEROBOT_FORMAT} for any LeRobot checkpoint)")
 
 
 @dataclass
