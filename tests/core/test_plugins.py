@@ -54,13 +54,16 @@ def bad_plugins(tmp_path_factory) -> Path:
     return root
 
 
-def test_list_shows_builtin_act_with_its_distribution():
+def test_list_shows_builtin_act_and_the_third_party_pi0_example_with_their_distributions():
     rows = {r["name"]: r for r in _list_json()}
     assert rows["act"]["source"] == "built-in"
     assert rows["act"]["status"] == "ok"
     assert rows["act"]["version"] == "0.1.0"
     for r in rows.values():
         assert set(r) >= {"name", "status", "source", "version", "extra", "description", "error"}
+    pi0 = rows["pi0"]  # plugins/afp-adapter-pi0, installed on its own (entry point group "afp")
+    assert pi0["source"] == "afp-adapter-pi0" and pi0["status"] == "ok" and pi0["version"] == "0.1.0"
+    assert pi0["extra"] == "lerobot" and "pi0" in pi0["description"]
 
 
 def test_broken_plugins_are_listed_as_failed_and_do_not_break_others(bad_plugins):
@@ -76,10 +79,11 @@ def test_broken_plugins_are_listed_as_failed_and_do_not_break_others(bad_plugins
 
 
 def test_afp_load_plugins_restricts_third_party(bad_plugins):
-    names = {r["name"] for r in _list_json(bad_plugins, env={"AFP_LOAD_PLUGINS": "act"})}
-    assert "act" in names and not names & {"afp_broken_import", "afp_dup"}
-    # Built-ins always load: the variable only restricts third-party plugins.
-    assert "act" in {r["name"] for r in _list_json(env={"AFP_LOAD_PLUGINS": ""})}
+    names = {r["name"] for r in _list_json(bad_plugins, env={"AFP_LOAD_PLUGINS": "pi0"})}
+    assert {"act", "pi0"} <= names and not names & {"afp_broken_import", "afp_dup"}
+    # Built-ins always load: the variable only restricts third-party plugins (the pi0 example is one).
+    names = {r["name"] for r in _list_json(env={"AFP_LOAD_PLUGINS": ""})}
+    assert "act" in names and "pi0" not in names
 
 
 def test_listing_does_not_import_heavy_libraries():
