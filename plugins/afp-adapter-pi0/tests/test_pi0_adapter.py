@@ -130,6 +130,7 @@ def test_inference_passes_are_not_recorded(case) -> None:
 
 
 def test_tiny_checkpoint_reloads_at_its_sizes_and_a_silent_random_init_is_caught(case, tmp_path: Path) -> None:
+    from afp.kit.lerobot import CheckpointMismatchError
     from afp_adapter_pi0.tiny import SIZES_FILE, load_tiny
 
     adapter, tc = case
@@ -143,7 +144,7 @@ def test_tiny_checkpoint_reloads_at_its_sizes_and_a_silent_random_init_is_caught
     assert adapter.describe(loaded).tiny  # the reloaded policy is known as tiny (saves its sizes again)
     sizes = json.loads((tmp_path / "ckpt" / SIZES_FILE).read_text())
     (tmp_path / "ckpt" / SIZES_FILE).write_text(json.dumps({**sizes, "vlm_mlp": 48}))  # weights no longer fit
-    with pytest.raises(RuntimeError, match="were not loaded"):
+    with pytest.raises(CheckpointMismatchError, match="do not fill this PI0Policy"):  # the kit checks every tensor
         adapter.load_policy(str(tmp_path / "ckpt"), tc.meta)
 
 

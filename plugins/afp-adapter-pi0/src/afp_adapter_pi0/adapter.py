@@ -17,34 +17,24 @@ suffix's first token, whose row is not read.
 from __future__ import annotations
 
 import contextlib
+import re
 from pathlib import Path
-from typing import Any, ContextManager, Mapping
+from typing import Any, Callable, ContextManager, Iterable, Mapping
 
-import torch
 from torch import nn
 
-from afp.kit import (
-    AdapterBase,
-    AdapterInfo,
-    AttentionRecord,
-    ImageFit,
-    PolicyStates,
-    TokenGrid,
-    ViewGrid,
-    require_package,
-    requires_grad_any,
-    unwrap_policy,
-)
-from afp.kit.lerobot import LeRobotPolicyIO
+from afp.kit import AdapterInfo, AttentionRecord, ImageFit, TokenGrid, ViewGrid, requires_grad_any, unwrap_policy
+from afp.kit.lerobot import LeRobotAdapter
 from afp_adapter_pi0.capture import capture_action_attention, expert_layers, paligemma_with_expert, vlm_layers
 from afp_adapter_pi0.tiny import TinyPI0Spec, config_overrides, read_sizes, save_sizes, tiny_pi0
 
-EMPTY_CAMERA_MARK = ".empty_camera_"
 
-
-class PI0Adapter(AdapterBase):
+class PI0Adapter(LeRobotAdapter):
     """AFP adapter for ``PI0Policy``: wraps the policy, never subclasses it.
 
+    The kit's :class:`afp.kit.lerobot.LeRobotAdapter` brings LeRobot's build / load (as ``lerobot-train``
+    does, with every checkpoint tensor checked against the model) / save / processors; this class adds what
+    is pi0's own: the tiny build, the token grid, the counted layers, the capture and ``describe``.
     ``build_policy(meta, {"tiny": True})`` is an offline tiny pi0 (``{"tiny": {"depth": 3}}`` changes its
     sizes, see :class:`afp_adapter_pi0.tiny.TinyPI0Spec`); other keys are ``PI0Config`` fields.
     ``load_policy("lerobot/pi0_base", meta)`` is the real path. ``PI0Adapter(layers=[...])`` restricts
@@ -52,60 +42,50 @@ class PI0Adapter(AdapterBase):
     """
 
     name = "pi0"
+    policy_type = "pi0"
 
-    def __init__(self, layers: list[int] | None = None) -> None:
-        require_package("lerobot", "lerobot")
-        self.io = LeRobotPolicyIO("pi0")
-        self.layers = None if layers is None else [int(i) for i in layers]
-        self._tiny: PolicyStates[TinyPI0Spec | None] = PolicyStates("tiny pi0 sizes")
-
-    # -- construction ---------------------------------------------------------------------------------
-    def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
-        overrides = dict(overrides or {})
+    # -- construction (hooks of LeRobotAdapter) ---------------------------------------------------------
+    def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         option = overrides.pop("tiny", None)
-        spec = TinyPI0Spec.from_option(option) if option else None
-        with tiny_pi0(spec) if spec else contextlib.nullcontext():
-            policy = self.io.build(dataset_meta, {**(config_overrides(spec) if spec else {}), **overrides})
-        self._tiny.set(policy, spec)
-        return policy
+        if not option:
+            return overrides, contextlib.nullcontext(), None
+        spec = TinyPI0Spec.from_option(option)
+        return {**config_overrides(spec), **overrides}, tiny_pi0(spec), spec
 
-    def load_policy(self, path: str, dataset_meta: Any | None = None, **kwargs: Any) -> nn.Module:
-        """LeRobot's ``PI0Policy.from_pretrained`` and processors, then a check that the weights really loaded.
-
-        lerobot 0.6.1's pi0 ``from_pretrained`` prints a warning and returns a randomly initialised model
-        when loading fails; fine-tuning that by mistake would waste a run, so a local checkpoint is compared
-        with the loaded model and a mismatch raises.
-        """
+    def load_context(self, path: str) -> tuple[ContextManager[Any], Any]:
         spec = read_sizes(path) if Path(path).is_dir() else None
-        with tiny_pi0(spec) if spec else contextlib.nullcontext():
-            policy = self.io.load(path, dataset_meta, **kwargs)
-        check_weights_loaded(policy, path)
-        self._tiny.set(policy, spec)
-        return policy
+        return (tiny_pi0(spec) if spec is not None else contextlib.nullcontext()), spec
+
+    def checkpoint_key_map(self, policy: nn.Module) -> Callable[[list[str]], Iterable[tuple[str, str]]]:
+        """The renames ``PI0Policy.from_pretrained`` applies (openpi's ``time_mlp_*``, the ``model.`` prefix, the
+        language embedding filled from ``lm_head``), so the kit compares each checkpoint tensor with its target."""
+
+        def pairs(names: list[str]) -> list[tuple[str, str]]:
+            out = []
+            for name in names:
+                target = re.sub(r"^time_mlp_(in|out)\.", r"action_time_mlp_\1.", name)
+                target = target if target.startswith("model.") else f"model.{target}"
+                out.append((name, target))
+                if target == "model.paligemma_with_expert.paligemma.lm_head.weight":
+                    out.append((name, "model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"))
+            return out
+
+        return pairs
 
     def save_policy(self, policy: nn.Module, path: str) -> None:
         """LeRobot's native layout (config, weights, processors); a tiny build also writes its sizes."""
-        self.io.save(policy, path)
-        spec = self._tiny.get(policy, lambda: None)
+        super().save_policy(policy, path)
+        spec = self.tiny_state(policy)
         if spec is not None:
             save_sizes(path, spec)
 
-    # -- data -----------------------------------------------------------------------------------------
-    def camera_keys(self, policy: nn.Module) -> list[str]:
-        return [k for k in unwrap_policy(policy).config.image_features if EMPTY_CAMERA_MARK not in k]
-
-    def delta_timestamps(self, policy: nn.Module, dataset_meta: Any) -> dict[str, list[float]] | None:
-        return self.io.delta_timestamps(policy, dataset_meta)
-
-    def preprocess(self, policy: nn.Module, batch: dict[str, Any]) -> dict[str, Any]:
-        return self.io.preprocess(policy, batch)
-
     # -- token grid -----------------------------------------------------------------------------------
     def image_fit(self, policy: nn.Module) -> ImageFit:
-        h, w = policy.config.image_resolution
+        h, w = unwrap_policy(policy).config.image_resolution
         return ImageFit(target_height=int(h), target_width=int(w), resize="keep_aspect", pad="centre")
 
     def tokens_per_side(self, policy: nn.Module) -> int:
+        policy = unwrap_policy(policy)
         patch = int(paligemma_with_expert(policy).paligemma.config.vision_config.patch_size)
         size = int(policy.config.image_resolution[0])
         if size % patch:
@@ -113,34 +93,24 @@ class PI0Adapter(AdapterBase):
         return size // patch
 
     def token_grid(self, policy: nn.Module, batch: Mapping[str, Any]) -> TokenGrid:
-        policy = unwrap_policy(policy)
-        present = [k for k in self.camera_keys(policy) if k in batch]
-        if not present:
-            raise ValueError(f"the batch has none of pi0's cameras {self.camera_keys(policy)}; batch keys: {sorted(batch)}")
         side, fit = self.tokens_per_side(policy), self.image_fit(policy)
         return TokenGrid(tuple(ViewGrid(camera=k, offset=i * side * side, rows=side, cols=side, fit=fit)
-                               for i, k in enumerate(present)))
+                               for i, k in enumerate(self.present_cameras(policy, batch))))
 
     # -- attention ------------------------------------------------------------------------------------
     def counted_layers(self, policy: nn.Module) -> list[int]:
         """Layers whose action-row attention is trained: the expert's q/k or the VLM's k projection learn."""
-        out = [i for i, (v, e) in enumerate(zip(vlm_layers(policy), expert_layers(policy), strict=True))
-               if requires_grad_any([*e.self_attn.q_proj.parameters(), *e.self_attn.k_proj.parameters(),
-                                     *v.self_attn.k_proj.parameters()])]
-        if self.layers is not None:
-            bad = sorted(set(self.layers) - set(out))
-            if bad:
-                raise ValueError(f"pi0 layers {bad} have no trained action-row attention; trained layers are {out}")
-            out = [i for i in out if i in set(self.layers)]
-        return out
+        policy = unwrap_policy(policy)
+        trained = [i for i, (v, e) in enumerate(zip(vlm_layers(policy), expert_layers(policy), strict=True))
+                   if requires_grad_any([*e.self_attn.q_proj.parameters(), *e.self_attn.k_proj.parameters(),
+                                         *v.self_attn.k_proj.parameters()])]
+        return self.select_layers(trained, "action-row attention")
 
     def attention_capture(
         self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
     ) -> ContextManager[AttentionRecord]:
         policy = unwrap_policy(policy)
-        layers = self.counted_layers(policy)
-        if not layers:
-            raise ValueError("no pi0 layer has trained action-row attention (everything is frozen): nothing for AFP to ground")
+        layers = self.capture_layers(policy, "action-row attention")
         return capture_action_attention(policy, self.token_grid(policy, batch), layers, reference=reference)
 
     def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
@@ -149,11 +119,10 @@ class PI0Adapter(AdapterBase):
         if policy is not None:
             policy = unwrap_policy(policy)
             side = self.tokens_per_side(policy)
-            tiny = self._tiny.get(policy, lambda: None) is not None
-            if tiny:  # a tiny checkpoint reloads at its saved sizes, through this plugin's code
+            if self.is_tiny(policy):  # a tiny checkpoint reloads at its saved sizes, through this plugin's code
                 loader, needs_afp = "afp_adapter_pi0.tiny:load_tiny", True
             found = {
-                "tiny": tiny,
+                "tiny": self.is_tiny(policy),
                 "trained_layers": self.counted_layers(policy),
                 "cameras": self.camera_keys(policy),
                 "tokens_per_camera": {k: f"{side}x{side}" for k in self.camera_keys(policy)},
@@ -177,26 +146,3 @@ class PI0Adapter(AdapterBase):
             loader_needs_afp=needs_afp,
             **found,
         )
-
-
-def check_weights_loaded(policy: nn.Module, path: str, n_check: int = 4) -> None:
-    """Raise where a local ``model.safetensors`` disagrees with the loaded policy (LeRobot's silent random init)."""
-    file = Path(path) / "model.safetensors"
-    if not file.is_file():
-        return  # a hub id: LeRobot resolves it from its cache, nothing local to compare
-    from safetensors import safe_open
-
-    state = policy.state_dict()
-    with safe_open(str(file), framework="pt") as f:
-        names = {k: (k if k.startswith("model.") else f"model.{k}") for k in f.keys()}
-        names = {k: n for k, n in names.items() if n in state}
-        if not names:
-            raise RuntimeError(f"{file} holds no tensor of this pi0 policy: LeRobot loaded nothing from it")
-        shapes = {k: torch.Size(f.get_slice(k).get_shape()) for k in names}  # header only, no tensor reads
-        bad = [k for k in names if shapes[k] != state[names[k]].shape]  # a strict load copies what fits, skips the rest
-        biggest = sorted(names, key=lambda k: -shapes[k].numel())[:n_check]  # norms start constant: compare big ones
-        bad += [k for k in biggest if k not in bad
-                and not torch.equal(f.get_tensor(k).to(state[names[k]].dtype), state[names[k]].cpu())]
-    if bad:
-        raise RuntimeError(f"pi0 weights from {path} were not loaded ({bad[0]} differs); LeRobot's from_pretrained "
-                           "printed why above (it returns a randomly initialised model on errors)")
