@@ -109,6 +109,9 @@ def loader_for_adapter(name: str) -> Callable[[str | Path], LoadedPolicy]:
         fmt = checkpoint_format(key)
     except (UnknownAdapterError, AdapterUnavailableError) as e:
         problem = str(e)
+    except (TypeError, ValueError) as e:  # pydantic's ValidationError is a ValueError
+        first = str(e).splitlines()[:3]
+        problem = f"adapter {key!r} does not describe itself with a valid AdapterInfo ({' '.join(first)})"
     else:
         if fmt == LEROBOT_FORMAT:
             return load_policy_for_eval

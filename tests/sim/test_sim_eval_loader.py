@@ -23,6 +23,8 @@ class _Declares:
     def describe(self, policy: Any = None) -> Any:
         if not self.typed:  # protocol v1: a plain dict, converted by afp.protocol.adapter_info
             return {"policy": "example.V1Policy", "checkpoint_format": self.fmt}
+        if self.fmt == "invalid":  # a field AdapterInfo types differently: not a valid card
+            return {"policy": "example.Bad", "checkpoint_format": "lerobot", "tokens_per_camera": 256}
         return AdapterInfo(name=self.name, policy_class="example.Policy", attention="-", query_rows="-", layers="-",
                            checkpoint_format=self.fmt)
 
@@ -35,6 +37,7 @@ def example_adapters() -> Iterator[None]:
     def register_adapters(register: Any) -> None:
         register("v1-lerobot", lambda: _Declares("v1-lerobot", "lerobot", typed=False))
         register("own-format", lambda: _Declares("own-format", "openvla", typed=True))
+        register("bad-card", lambda: _Declares("bad-card", "invalid", typed=True))
 
     mod.register_adapters = register_adapters
     plugins.register_plugin(mod, source="tests")
@@ -55,5 +58,8 @@ def test_other_formats_and_unknown_names_are_refused_naming_the_lerobot_adapters
     assert "'own-format' saves 'openvla' checkpoints" in msg
     listed = msg.split("adapters with LeRobot checkpoints: ")[1].split(" (or")[0].split(", ")
     assert {"act", "pi0", "v1-lerobot"} <= set(listed) and "own-format" not in listed  # read from the registry
+    assert "bad-card" not in listed
     with pytest.raises(EvalError, match="unknown adapter 'nope'.*adapters with LeRobot checkpoints: .*pi0"):
         loader_for_adapter("nope")
+    with pytest.raises(EvalError, match="'bad-card' does not describe itself with a valid AdapterInfo.*tokens_per_camera"):
+        loader_for_adapter("bad-card")
