@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-
-from vla_fixtures import masks_of, toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import masks_of, one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from vla_fixtures import ONE_THREAD_ENV, masks_of, toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import ONE_THREAD_ENV, masks_of, one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_lerobot_discovers_smolvla_afp_and_its_forward_adds_the_weighted_afp_loss(tmp_path: Path) -> None:
+    import lerobot_policy_afp
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -27,8 +27,6 @@ def test_lerobot_discovers_smolvla_afp_and_its_forward_adds_the_weighted_afp_los
     from afp.grounding import afp_loss, pool_mask_to_grid
     from afp_adapters.smolvla.adapter import SmolVLAAdapter
     from afp_adapters.smolvla.tiny import tiny_smolvla_overrides
-
-    import lerobot_policy_afp
 
     dist = importlib.metadata.distribution("lerobot_policy_afp")  # installed, as a user installs it
     assert dist.metadata["Name"].startswith("lerobot_policy_")  # the prefix LeRobot's discovery looks for

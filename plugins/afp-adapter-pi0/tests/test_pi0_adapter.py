@@ -130,8 +130,9 @@ def test_inference_passes_are_not_recorded(case) -> None:
 
 
 def test_tiny_checkpoint_reloads_at_its_sizes_and_a_silent_random_init_is_caught(case, tmp_path: Path) -> None:
-    from afp.kit.lerobot import CheckpointMismatchError
     from afp_adapter_pi0.tiny import SIZES_FILE, load_tiny
+
+    from afp.kit.lerobot import CheckpointMismatchError
 
     adapter, tc = case
     adapter.save_policy(tc.policy, str(tmp_path / "ckpt"))

@@ -30,7 +30,15 @@ from typing import Any, ContextManager
 import torch
 from torch import nn
 
-from afp.kit import AttentionRecord, TokenGrid, forward_hooks, in_backward, outside_checkpoint, patched_attributes, recording
+from afp.kit import (
+    AttentionRecord,
+    TokenGrid,
+    forward_hooks,
+    in_backward,
+    outside_checkpoint,
+    patched_attributes,
+    recording,
+)
 
 
 def paligemma_with_expert(policy: nn.Module) -> nn.Module:
