@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Any, Callable
 
-from afp.hookspecs import hookimpl
+from afp.kit import hookimpl
 
 BUILTIN_ADAPTERS: list[dict[str, Any]] = [
     {"name": "act", "factory": "afp_adapters.act.adapter:ACTAdapter", "extra": "lerobot", "aliases": ("lerobot-act",),

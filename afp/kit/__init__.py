@@ -52,6 +52,12 @@ __all__ = [
     "toy_case", "toy_dataset", "unwrap_policy", "view_column_slices",
 ]
 
-from afp.errors import AfpError, UserError  # noqa: E402  (the one error root, re-exported for adapters)
+# The error root, the plugin hook marker, the registry and the AFP loss pieces: what plugins and integrations
+# (e.g. integrations/lerobot-train) need besides capture, so they too import nothing of afp outside the kit.
+from afp.errors import AfpError, UserError  # noqa: E402
+from afp.grounding import afp_loss, pool_mask_to_grid  # noqa: E402
+from afp.hookspecs import hookimpl  # noqa: E402
+from afp.pcgrad import afp_backward  # noqa: E402
+from afp.plugins import get_adapter  # noqa: E402
 
-__all__ += ["AfpError", "UserError"]
+__all__ += ["AfpError", "UserError", "afp_backward", "afp_loss", "get_adapter", "hookimpl", "pool_mask_to_grid"]

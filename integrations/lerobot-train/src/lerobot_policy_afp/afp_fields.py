@@ -41,7 +41,7 @@ class AFPOptions:
 @functools.cache
 def adapter_named(name: str) -> Any:
     """The afp adapter registered as ``name`` (built once; capture keeps no state between calls)."""
-    from afp import get_adapter
+    from afp.kit import get_adapter
 
     return get_adapter(name)
 
@@ -49,7 +49,7 @@ def adapter_named(name: str) -> Any:
 def afp_forward(policy: Any, adapter_name: str, parent_forward: Any, batch: dict[str, Any], *args: Any,
                 **kwargs: Any) -> Any:
     """``parent_forward`` under the adapter's attention capture, plus ``afp_lam * L_AFP`` when training with masks."""
-    from afp import afp_loss, pool_mask_to_grid
+    from afp.kit import afp_loss, pool_mask_to_grid
 
     masks = {k[len(MASK_PREFIX):]: batch[k] for k in list(batch) if is_mask_key(k)}
     batch = {k: v for k, v in batch.items() if not is_mask_key(k)}
