@@ -123,7 +123,9 @@ def finetune(
 
     adapter = get_adapter(cfg.adapter)
     meta = load_metadata(cfg.dataset)
-    policy = adapter.load_policy(cfg.pretrained, meta) if cfg.pretrained else adapter.build_policy(meta, cfg.policy)
+    # Policy options reach both paths: a pretrained load needs them too (e.g. where a policy's code lives).
+    policy = (adapter.load_policy(cfg.pretrained, meta, **dict(cfg.policy)) if cfg.pretrained
+              else adapter.build_policy(meta, cfg.policy))
     policy.to(device)
     policy.train()
     named = adapter.trainable_parameters(policy)

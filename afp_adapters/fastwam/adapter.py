@@ -3,9 +3,9 @@
 FastWAM runs, in every layer, one joint attention over ``[video tokens | action tokens]`` through
 ``MoTLayer._mixed_attention(q_cat, k_cat, v_cat, attention_mask)`` (SDPA with a boolean MoT mask:
 action rows see the first latent frame and all action tokens). SDPA returns no weights, so during
-capture each layer's ``_mixed_attention`` is shadowed by an *instance* attribute that reads the action
-rows with :func:`afp.kit.probe.probe_attention` from the same q and k (already rotated) and mask,
-then calls the original; leaving the context deletes the attribute, so the class is never patched.
+capture each layer's ``_mixed_attention`` is shadowed by an *instance* attribute that records the action
+rows from the same q and k (already rotated) and mask, then calls the original
+(:mod:`afp_adapters.fastwam.capture`); leaving the context deletes the attribute.
 
 Token layout (read in ``FastWAM._run_training_mot``): the video tokens of latent frame 0 (the clean
 current frame) come first, in raster order over ``(H / 16 / 2) x (W / 16 / 2)`` cells (Wan2.2 VAE 16x,
@@ -17,36 +17,56 @@ layer (all layers are trainable; with ``freeze_video_expert`` the action blocks 
 ``build_policy`` with ``{"tiny": true}`` builds a small FastWAM offline (see
 :mod:`afp_adapters.fastwam.tiny`); otherwise it is LeRobot's own constructor, which downloads the
 Wan2.2 VAE and UMT5 text encoder (the path users take; fine-tuning usually starts from ``load_policy``).
+``describe(policy)`` says which one is running (``tiny``).
 """
 
 from __future__ import annotations
 
 import json
-import weakref
-from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterator, Mapping
+from typing import Any, ContextManager, Mapping
 
 import torch
 from torch import nn
 
-from afp.kit.probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
-from afp.extras import require_package
+from afp.kit import (
+    AdapterBase,
+    AdapterInfo,
+    AttentionRecord,
+    ImageFit,
+    PolicyStates,
+    TokenGrid,
+    ViewGrid,
+    recording,
+    require_package,
+    unwrap_policy,
+)
 from afp.kit.lerobot import is_mask_key, make_config
-from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
+from afp_adapters.fastwam.capture import mixed_attention
 
 TINY_MARKER = "afp_fastwam_tiny.json"
 VAE_SPATIAL = 16  # Wan2.2 VAE (WanVideoVAE38.upsampling_factor)
 VAE_TEMPORAL = 4
+LOADER = "lerobot.policies.fastwam.modeling_fastwam:FastWAMPolicy.from_pretrained"
 
 
-class FastWAMAdapter:
+@dataclass
+class FastWAMState:
+    """The policy's own pre/post processors and whether it is afp's tiny build."""
+
+    preprocessor: Any
+    postprocessor: Any
+    tiny: bool
+
+
+class FastWAMAdapter(AdapterBase):
     """PolicyAdapter for LeRobot's FastWAM. Policy overrides are FastWAMConfig fields, plus ``tiny``."""
 
     name = "fastwam"
 
     def __init__(self) -> None:
-        self._processors: "weakref.WeakKeyDictionary[nn.Module, tuple[Any, Any]]" = weakref.WeakKeyDictionary()
+        self.states: PolicyStates[FastWAMState] = PolicyStates("FastWAM processors")
 
     # -- construction ---------------------------------------------------------------------------
     def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
@@ -65,9 +85,7 @@ class FastWAMAdapter:
         cfg.set_dataset_feature_metadata({k: v for k, v in dataset_meta.features.items() if not is_mask_key(k)})
         policy = cls(config=cfg)
         policy.to(cfg.device)
-        self._make_processors(policy, dataset_meta.stats)
-        if tiny:
-            object.__setattr__(policy, "_afp_tiny", True)
+        self._make_processors(policy, dataset_meta.stats, tiny=tiny)
         return policy
 
     @staticmethod
@@ -79,20 +97,26 @@ class FastWAMAdapter:
         state = feats.get("observation.state")
         return action_dim, (int(state["shape"][-1]) if state is not None else None)
 
-    def _make_processors(self, policy: nn.Module, stats: Any, pretrained_path: str | None = None) -> None:
+    def _make_processors(self, policy: nn.Module, stats: Any, pretrained_path: str | None = None, *,
+                         tiny: bool) -> None:
         from lerobot.policies.factory import make_pre_post_processors
 
         if pretrained_path is not None:
             pre, post = make_pre_post_processors(policy.config, pretrained_path=pretrained_path)
         else:
             pre, post = make_pre_post_processors(policy.config, dataset_stats=stats)
-        self._processors[policy] = (pre, post)
+        self.states.set(policy, FastWAMState(pre, post, tiny))
 
     def load_policy(self, path: str, dataset_meta: Any | None = None, **kwargs: Any) -> nn.Module:
-        """A folder written by :meth:`save_policy` (tiny or real) or a LeRobot FastWAM checkpoint."""
+        """A folder written by :meth:`save_policy` (tiny or real) or a LeRobot FastWAM checkpoint.
+
+        ``kwargs`` are the run's policy options; ``tiny`` is read from the folder, not from them.
+        """
         require_package("lerobot", "lerobot")
+        kwargs = {k: v for k, v in kwargs.items() if k != "tiny"}
         p = Path(path)
-        if (p / TINY_MARKER).is_file():
+        tiny = (p / TINY_MARKER).is_file()
+        if tiny:
             from lerobot.configs.policies import PreTrainedConfig
 
             from afp_adapters.fastwam.tiny import load_frozen_parts, tiny_policy_class
@@ -100,31 +124,25 @@ class FastWAMAdapter:
             cfg = PreTrainedConfig.from_pretrained(str(p))
             policy = tiny_policy_class().from_pretrained(str(p), config=cfg)
             load_frozen_parts(policy, p)
-            object.__setattr__(policy, "_afp_tiny", True)
         else:
-            from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
             from lerobot.configs.policies import PreTrainedConfig
+            from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
 
             cfg = PreTrainedConfig.from_pretrained(path)
+            for k, v in kwargs.items():
+                if not hasattr(cfg, k):
+                    raise ValueError(f"unknown FastWAM policy option {k!r} (not a FastWAMConfig field)")
+                setattr(cfg, k, v)
             if dataset_meta is not None:
                 cfg.set_dataset_feature_metadata({k: v for k, v in dataset_meta.features.items() if not is_mask_key(k)})
-            policy = FastWAMPolicy.from_pretrained(path, config=cfg, **kwargs)
+            policy = FastWAMPolicy.from_pretrained(path, config=cfg)
         try:
-            self._make_processors(policy, None, pretrained_path=str(p))
+            self._make_processors(policy, None, pretrained_path=str(p), tiny=tiny)
         except (FileNotFoundError, OSError, ValueError):
-            self._make_processors(policy, getattr(dataset_meta, "stats", None))
+            self._make_processors(policy, getattr(dataset_meta, "stats", None), tiny=tiny)
         return policy
 
-    def _procs(self, policy: nn.Module) -> tuple[Any, Any]:
-        try:
-            return self._processors[policy]
-        except KeyError as e:
-            raise RuntimeError("this FastWAM policy was not built or loaded by the fastwam adapter") from e
-
-    # -- protocol -------------------------------------------------------------------------------
-    def trainable_parameters(self, policy: nn.Module) -> list[tuple[str, nn.Parameter]]:
-        return [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
-
+    # -- structure ------------------------------------------------------------------------------
     def camera_keys(self, policy: nn.Module) -> list[str]:
         # FastWAM concatenates cameras in sorted key order (modeling_fastwam._stack_video_from_images).
         return sorted(policy.config.image_features)
@@ -169,91 +187,68 @@ class FastWAMAdapter:
         return torch.arange(lay["video_len"], lay["video_len"] + lay["action_len"])
 
     def preprocess(self, policy: nn.Module, batch: dict[str, Any]) -> dict[str, Any]:
-        pre, _ = self._procs(policy)
+        pre = self.states.get(policy).preprocessor
         return pre({k: v for k, v in batch.items() if not is_mask_key(k)})
 
-    def probed_layers(self, policy: nn.Module) -> list[int]:
+    def trained_layers(self, policy: nn.Module) -> list[int]:
         return [i for i, layer in enumerate(policy.model.mot.layers) if any(p.requires_grad for p in layer.parameters())]
 
-    @contextmanager
-    def capture(self, policy: nn.Module) -> Iterator[LayerProbes]:
-        """Shadow each probed layer's ``_mixed_attention`` with a recording wrapper; restored on exit."""
+    # -- capture --------------------------------------------------------------------------------
+    def attention_capture(self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
+                          ) -> ContextManager[AttentionRecord]:
+        """Shadow each trained layer's ``_mixed_attention`` with a recording wrapper; removed on exit."""
+        policy = unwrap_policy(policy)
         layers = policy.model.mot.layers
-        rows = self.query_rows(policy)
-        cols = self.token_grid(policy).key_indices()
-        total = int(rows[-1]) + 1
-        record = LayerProbes()
-        installed: list[tuple[nn.Module, Any]] = []
-        try:
-            for idx in self.probed_layers(policy):
-                layer = layers[idx]
-                previous = layer.__dict__.get("_mixed_attention")
-                inner = layer._mixed_attention
-                layer.__dict__["_mixed_attention"] = _recording_mixed_attention(inner, layer, idx, record, rows, cols, total)
-                installed.append((layer, previous))
-            yield record
-        finally:
-            for layer, previous in installed:
-                if previous is None:
-                    layer.__dict__.pop("_mixed_attention", None)
-                else:
-                    layer.__dict__["_mixed_attention"] = previous
-
-    def forward(self, policy: nn.Module, batch: Mapping[str, Any], *, capture: bool = True) -> AdapterOutput:
-        grid = self.token_grid(policy)
-        if capture:
-            with self.capture(policy) as rec:
-                loss, metrics = policy.forward(dict(batch))
-            layer_att = rec.stacked()
-            attention = layer_att.mean(dim=0)
-            check_capture_has_grad(attention, "fastwam")
-            check_attention(attention, grid)
-        else:
-            loss, metrics = policy.forward(dict(batch))
-            layer_att = attention = None
-        info = {k: float(v) for k, v in metrics.items() if isinstance(v, (int, float))}
-        return AdapterOutput(loss, attention, grid, layer_att, info)
+        installed = [(i, layers[i]) for i in self.trained_layers(policy)]
+        return recording(self.token_grid(policy), reference, mixed_attention(installed, self.query_rows(policy)))
 
     def save_policy(self, policy: nn.Module, path: str) -> None:
         """LeRobot's native layout (config, ``model.safetensors``, processors); tiny builds add their frozen parts."""
+        policy = unwrap_policy(policy)
+        state = self.states.get(policy)
         out = Path(path)
         out.mkdir(parents=True, exist_ok=True)
         policy.save_pretrained(out)
-        pre, post = self._procs(policy)
-        pre.save_pretrained(out)
-        post.save_pretrained(out)
-        if getattr(policy, "_afp_tiny", False):
+        state.preprocessor.save_pretrained(out)
+        state.postprocessor.save_pretrained(out)
+        if state.tiny:
             from afp_adapters.fastwam.tiny import save_frozen_parts
 
             save_frozen_parts(policy, out)
             (out / TINY_MARKER).write_text(json.dumps({"tiny": True, "note": "VAE/text encoder are random tiny ones"}))
 
-    def describe(self, policy: nn.Module | None = None) -> dict[str, Any]:
-        d: dict[str, Any] = {
-            "name": self.name,
-            "attention": "probe at MoTLayer._mixed_attention (instance-level wrapper, SDPA untouched)",
-            "query_rows": "all action tokens of the joint [video | action] sequence",
-            "image_tokens": "first latent frame, cameras side by side (ViewGrid.row_stride)",
-        }
+    def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
+        info: dict[str, Any] = {}
+        tiny = False
         if policy is not None:
-            d["token_grid"] = self.token_grid(policy).to_dict()
-            d["probed_layers"] = self.probed_layers(policy)
-        return d
+            policy = unwrap_policy(policy)
+            grid = self.token_grid(policy)
+            tiny = self.states.get(policy).tiny
+            info = {
+                "tiny": tiny,
+                "trained_layers": self.trained_layers(policy),
+                "cameras": self.camera_keys(policy),
+                "tokens_per_camera": {v.camera: f"{v.rows}x{v.cols}" for v in grid.views},
+                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
+                "extra": {"token_grid": grid.to_dict()},
+            }
+        return AdapterInfo(
+            name=self.name,
+            policy_class="lerobot.policies.fastwam.modeling_fastwam.FastWAMPolicy",
+            attention="MoTLayer._mixed_attention (joint [video | action] SDPA with the MoT mask): probe from its "
+                      "q/k through an instance-level wrapper",
+            query_rows="all action tokens of the joint [video | action] sequence",
+            layers="every MoT layer with trainable parameters (mean over layers, heads and action tokens)",
+            image_fit="cameras in sorted key order, each stretched to image_size[0] x image_size[1]/n_cameras and "
+                      "concatenated along the width; tokens of the first latent frame (32 px per token)",
+            checkpoint_format="lerobot",
+            # A tiny build's VAE/text encoder are afp's random tiny ones: only afp can rebuild them.
+            loader="afp_adapters.fastwam.adapter:load_saved" if tiny else LOADER,
+            loader_needs_afp=tiny,
+            **info,
+        )
 
 
-def _recording_mixed_attention(inner: Callable[..., torch.Tensor], layer: nn.Module, idx: int, record: LayerProbes,
-                               rows: torch.Tensor, cols: torch.Tensor, total: int) -> Callable[..., torch.Tensor]:
-    heads = int(layer.num_heads)
-
-    def wrapper(q_cat: torch.Tensor, k_cat: torch.Tensor, v_cat: torch.Tensor, attention_mask: torch.Tensor) -> torch.Tensor:
-        if q_cat.shape[1] == total:  # the joint [video | action] call (not the cached-inference paths)
-            b, s, _ = q_cat.shape
-            q = q_cat.view(b, s, heads, -1).transpose(1, 2)
-            k = k_cat.view(b, k_cat.shape[1], heads, -1).transpose(1, 2)
-            mask = attention_mask.to(device=q.device)
-            with outside_checkpoint():
-                res = probe_attention(q, k, rows.to(q.device), cols.to(q.device), mask=mask)
-            record.add(res.attention, idx)
-        return inner(q_cat=q_cat, k_cat=k_cat, v_cat=v_cat, attention_mask=attention_mask)
-
-    return wrapper
+def load_saved(path: str) -> nn.Module:
+    """Load a folder written by :meth:`FastWAMAdapter.save_policy` (the tiny build's ``AdapterInfo.loader``)."""
+    return FastWAMAdapter().load_policy(path)

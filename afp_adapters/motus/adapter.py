@@ -2,255 +2,230 @@
 
 Motus trains three experts that meet in one joint attention per layer over
 ``[video tokens | action tokens | understanding tokens]``: the Wan2.2 video DiT, an action expert over
-``[state, action chunk, registers]`` and an understanding expert over a frozen VLM's features. Each layer
-calls its video block's ``self_attn(x, seq_lens, grid_sizes, freqs, action_q=..., action_k=..., und_q=...,
-und_k=..., attn_mask=...)``, which RMS-norms and rotates (3-D RoPE) the video q/k, concatenates the three
-modalities and runs flash attention, which returns no weights.
-
-How a-bar is read: during :meth:`MotusAdapter.capture` each layer's ``self_attn`` carries three forward
-hooks — a pre-hook keeping the action/understanding q/k and the RoPE inputs, a hook on ``self_attn.norm_k``
-keeping the video keys, and a post-hook that rotates those keys with the host module's own ``rope_apply``
-and calls :func:`afp.kit.probe.probe_attention` for the action rows over all keys (the full
-softmax normaliser), keeping the first latent frame's columns. Hooks are removed on exit; nothing is
-patched. Query rows are the action tokens of the segment (``query_rows="actions"``, default) or the whole
+``[state, action chunk, registers]`` and an understanding expert over a frozen Qwen3-VL's features.
+a-bar is read at each layer's video ``self_attn`` by hooks (:mod:`afp_adapters.motus.capture`): the
+action rows' softmax over all keys, recomputed with the probe, keeping the first latent frame's columns.
+Query rows are the action tokens of the segment (``policy.query_rows="actions"``, default) or the whole
 segment with state and registers (``"segment"``).
 
-Image tokens: the Wan2.2 VAE compresses 16x in space (4x in time, frame 0 alone), then 2 x 2 patches:
-frame 0 is a ``H/32 x W/32`` grid. Motus packs several cameras into one image: at 384 x 320 a 12 x 10
-grid with the head camera in rows 0-7 and two wrist cameras in rows 8-11 (cols 0-4 and 5-9). Each camera
-is resized with centred padding into its slot, so each is a sub-rectangle of the grid
-(``ViewGrid.row_stride`` = 10) with its own :class:`~afp.protocol.ImageFit`.
+Image tokens: frame 0 of the latents is a ``H/32 x W/32`` grid (Wan2.2 VAE 16x, then 2 x 2 patches).
+Cameras are packed into one image as Motus's datasets do (:mod:`afp_adapters.motus.processor`): at
+384 x 320 a 12 x 10 grid with the head camera in rows 0-7 and two wrist cameras in rows 8-11 (cols 0-4 and
+5-9), each a sub-rectangle (``ViewGrid.row_stride`` = 10) with its own :class:`~afp.kit.ImageFit`.
+
+Three ways to get a policy, never silently a toy:
+
+- ``--set policy.motus_root=CLONE [--set policy.motus_config=FILE]``: real Motus built from its config
+  (its Wan2.2 / Qwen3-VL backbones at the config's paths); ``--pretrained DIR`` with the same options loads a
+  Motus checkpoint folder (:mod:`afp_adapters.motus.checkpoint`). Language embeddings (T5) and VLM inputs
+  (Qwen3-VL processor) are computed from the dataset's task strings with the encoders the config names.
+- ``--set policy.tiny=true``: afp's offline tiny Motus (:mod:`afp_adapters.motus.tiny`), for tests and demos.
+- neither: a one-line error saying what to pass.
 
 Trainable: the video, action and understanding experts (the VLM and VAE frozen), as Motus fine-tunes;
 its recipe is AdamW 5e-5, weight decay 0.01, gradient clip 0.5 (the trainer owns the optimiser).
-
-Motus is not a package: with a clone of thu-ml/Motus on ``sys.path`` (or ``policy.motus_root``) the
-adapter hooks its modules by the same attribute names; Motus itself needs CUDA and flash-attn. Tests and
-demos use :mod:`afp_adapters.motus.tiny` (``build_policy``).
 """
 
 from __future__ import annotations
 
-import importlib
 import json
-import math
-import sys
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, ContextManager, Mapping
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from afp.kit.probe import LayerProbes, check_capture_has_grad, outside_checkpoint, probe_attention
-from afp.extras import require_package
-from afp.protocol import AdapterOutput, ImageFit, TokenGrid, ViewGrid, check_attention
+from afp.kit import (
+    AdapterBase,
+    AdapterInfo,
+    AttentionRecord,
+    ImageFit,
+    PolicyStates,
+    TokenGrid,
+    UserError,
+    ViewGrid,
+    recording,
+    require_package,
+    unwrap_policy,
+)
+from afp_adapters.motus import checkpoint as ckpt
+from afp_adapters.motus.capture import joint_attention
+from afp_adapters.motus.processor import (
+    CELL_PX,
+    CameraSlot,
+    MotusSettings,
+    grid_shape,
+    normalize,
+    pack_frames,
+    pack_layout,
+    settings_for,
+    task_strings,
+)
 
-CELL_PX = 32  # Wan2.2 VAE 16x, then 2 x 2 patches
-TINY_MARKER = "afp_motus_tiny.json"
-IMAGE_PREFIX = "observation.images."
-
-
-# --------------------------------------------------------------------------------------------------
-# Camera packing
-# --------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class CameraSlot:
-    """One camera's rectangle in token cells of the packed first-frame grid."""
-
-    camera: str
-    top: int
-    left: int
-    rows: int
-    cols: int
-
-
-def pack_layout(cameras: Sequence[str], grid_rows: int, grid_cols: int, head_rows: int | None = None) -> list[CameraSlot]:
-    """Motus's packing: camera 0 (head) over the top ``head_rows`` rows, up to two more (wrists) side by
-    side in the rows below (left half, right half). A missing wrist leaves its half black."""
-    if not 1 <= len(cameras) <= 3:
-        raise ValueError(f"Motus packs one head camera and up to two wrist cameras; got {len(cameras)}: {list(cameras)}")
-    head_rows = grid_rows * 2 // 3 if head_rows is None else head_rows
-    if len(cameras) == 1:
-        return [CameraSlot(cameras[0], 0, 0, grid_rows, grid_cols)]
-    if not 0 < head_rows < grid_rows:
-        raise ValueError(f"head_rows must be between 1 and {grid_rows - 1}, got {head_rows}")
-    half = grid_cols // 2
-    slots = [CameraSlot(cameras[0], 0, 0, head_rows, grid_cols),
-             CameraSlot(cameras[1], head_rows, 0, grid_rows - head_rows, half)]
-    if len(cameras) == 3:
-        slots.append(CameraSlot(cameras[2], head_rows, half, grid_rows - head_rows, grid_cols - half))
-    return slots
+FROZEN_PREFIXES = ("vlm_model.", "video_model.vae.")
+STEP_INPUTS = ("first_frame", "video_frames", "state", "actions", "language_embeddings", "vlm_inputs")
 
 
-def fit_into(image: torch.Tensor, height: int, width: int) -> torch.Tensor:
-    """Resize ``[N, 3, h, w]`` keeping aspect, pad black, centred (Motus's ``resize_with_padding``)."""
-    h, w = image.shape[-2:]
-    fit = ImageFit(height, width, resize="keep_aspect", pad="centre")
-    out_h, out_w, top, left, ch, cw = fit.fitted_box(h, w)
-    resized = F.interpolate(image, size=(ch, cw), mode="bilinear", align_corners=False, antialias=True)
-    canvas = image.new_zeros(image.shape[0], image.shape[1], out_h, out_w)
-    canvas[..., top : top + ch, left : left + cw] = resized
-    return canvas
+class MotusSetupError(UserError, ValueError):
+    """How to get a Motus policy was not said (no clone, no checkpoint, no ``policy.tiny``)."""
 
 
-# --------------------------------------------------------------------------------------------------
-# Settings kept with a policy
-# --------------------------------------------------------------------------------------------------
+NO_POLICY = ("Motus needs a policy: pass --set policy.motus_root=/path/to/Motus (a clone of thu-ml/Motus; with "
+             "--set policy.motus_config=FILE for its config, or --pretrained DIR for a Motus checkpoint folder), "
+             "or --set policy.tiny=true for afp's offline tiny Motus")
+
+
 @dataclass
-class MotusSettings:
-    camera_keys: list[str]
-    head_rows: int | None = None
-    query_rows: str = "actions"
-    state_mean: list[float] = field(default_factory=list)
-    state_std: list[float] = field(default_factory=list)
-    action_mean: list[float] = field(default_factory=list)
-    action_std: list[float] = field(default_factory=list)
-    max_text_len: int = 64
+class MotusState:
+    """What the adapter keeps per policy (in :class:`afp.kit.PolicyStates`, never on the policy)."""
+
+    settings: MotusSettings
+    tiny: bool
+    tokenizer: Any = None  # tiny: the instruction tokenizer
+    text: ckpt.MotusText | None = None  # real: T5 + VLM processor
+    fields: dict[str, Any] = field(default_factory=dict)  # real: the MotusConfig fields it was built with
+    options: dict[str, Any] = field(default_factory=dict)  # real: adapter options to save (motus_root, text)
 
 
-def _stat(stats: Mapping[str, Any] | None, key: str, name: str, dim: int, default: float) -> list[float]:
-    st = (stats or {}).get(key) or {}
-    if name not in st:
-        return [default] * dim
-    vals = [float(x) for x in torch.as_tensor(st[name]).reshape(-1).tolist()]
-    if len(vals) != dim:
-        raise ValueError(f"statistics of {key!r} have {len(vals)} dims, the feature has {dim}")
-    return vals
-
-
-def _import_motus(root: str | None) -> Any:
-    """Import Motus's ``models.motus`` from a clone (``root``) or the path; a clear error otherwise."""
-    if root is not None:
-        root = str(Path(root).resolve())
-        if root not in sys.path:
-            sys.path.insert(0, root)
-    try:
-        return importlib.import_module("models.motus")
-    except ImportError as e:
-        raise ImportError(
-            "Motus is not installed: clone https://github.com/thu-ml/Motus, install its requirements and pass "
-            "its folder as policy.motus_root (or put it on PYTHONPATH)"
-        ) from e
-
-
-class MotusAdapter:
-    """PolicyAdapter for Motus. Overrides: ``cameras``, ``head_rows``, ``query_rows`` ("actions" or
-    "segment"), ``motus_root``/``motus_config`` for a real Motus, and TinyMotusConfig fields for the tiny build."""
+class MotusAdapter(AdapterBase):
+    """PolicyAdapter for Motus. Options: ``tiny``, ``motus_root``, ``motus_config``, ``cameras``, ``head_rows``,
+    ``query_rows``, ``normalization``, T5 paths (``t5_checkpoint``, ``t5_tokenizer``, ``text_len``), and
+    MotusConfig fields (real) or TinyMotusConfig fields (tiny)."""
 
     name = "motus"
-    state_attr = "_afp_motus"
+
+    def __init__(self) -> None:
+        self.states: PolicyStates[MotusState] = PolicyStates("Motus settings")
 
     # -- construction ---------------------------------------------------------------------------
     def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
+        opts = dict(overrides or {})
+        tiny = bool(opts.pop("tiny", False))
+        real = opts.get("motus_root") is not None or opts.get("motus_config") is not None
+        if tiny and real:
+            raise MotusSetupError("policy.tiny=true and policy.motus_root/motus_config exclude each other: choose one")
+        if not tiny and not real:
+            raise MotusSetupError(NO_POLICY)
+        settings, dims = settings_for(dataset_meta, opts)
+        if tiny:
+            return self._build_tiny(settings, dims, opts)
+        policy, fields, _ = ckpt.build_real(opts, dims)
+        self._attach_real(policy, settings, fields, opts)
+        return policy
+
+    def _build_tiny(self, settings: MotusSettings, dims: tuple[int, int], opts: Mapping[str, Any]) -> nn.Module:
         require_package("transformers", "motus")
         from afp_adapters.motus.tiny import TinyMotus, TinyMotusConfig
 
-        overrides = dict(overrides or {})
-        overrides.pop("tiny", None)
-        settings, dims = self._settings(dataset_meta, overrides)
-        fields = {k: v for k, v in overrides.items() if k in TinyMotusConfig.__dataclass_fields__}
-        unknown = set(overrides) - set(fields) - {"cameras", "head_rows", "query_rows"}
+        fields = {k: v for k, v in opts.items() if k in TinyMotusConfig.__dataclass_fields__}
+        unknown = set(opts) - set(fields) - {"cameras", "head_rows", "query_rows", "normalization"}
         if unknown:
-            raise ValueError(f"unknown Motus policy options {sorted(unknown)}")
-        cfg = TinyMotusConfig(action_state_dim=dims[0], action_dim=dims[1], **fields)
-        policy = TinyMotus(cfg)
-        self._attach(policy, settings, tiny=True)
-        self._layout(policy)  # validate the packing now
+            raise ValueError(f"unknown tiny Motus policy options {sorted(unknown)} "
+                             f"(TinyMotusConfig fields: {sorted(TinyMotusConfig.__dataclass_fields__)})")
+        policy = TinyMotus(TinyMotusConfig(action_state_dim=dims[0], action_dim=dims[1], **fields))
+        self._attach_tiny(policy, settings)
         return policy
 
-    def _settings(self, dataset_meta: Any, overrides: Mapping[str, Any]) -> tuple[MotusSettings, tuple[int, int]]:
-        feats = dict(getattr(dataset_meta, "features", {}) or {})
-        cams = list(overrides.get("cameras") or [k for k in feats if k.startswith(IMAGE_PREFIX)])
-        missing = [c for c in cams if c not in feats]
-        if missing:
-            raise ValueError(f"cameras {missing} are not dataset features")
-        for key in ("observation.state", "action"):
-            if key not in feats:
-                raise ValueError(f"the dataset has no {key!r} feature; Motus needs state and action")
-        sd = int(math.prod(feats["observation.state"]["shape"]))
-        ad = int(math.prod(feats["action"]["shape"]))
-        stats = getattr(dataset_meta, "stats", None)
-        settings = MotusSettings(
-            camera_keys=cams, head_rows=overrides.get("head_rows"), query_rows=str(overrides.get("query_rows", "actions")),
-            state_mean=_stat(stats, "observation.state", "mean", sd, 0.0),
-            state_std=_stat(stats, "observation.state", "std", sd, 1.0),
-            action_mean=_stat(stats, "action", "mean", ad, 0.0), action_std=_stat(stats, "action", "std", ad, 1.0),
-        )
-        if settings.query_rows not in ("actions", "segment"):
-            raise ValueError(f"query_rows must be 'actions' or 'segment', got {settings.query_rows!r}")
-        return settings, (sd, ad)
+    def _attach_tiny(self, policy: nn.Module, settings: MotusSettings) -> None:
+        # TODO(kit): afp.kit.tiny_text.make_tiny_tokenizer once it is on main (adapters must not import each other).
+        from afp_adapters.openvla.tiny import make_tiny_tokenizer
 
-    def _attach(self, policy: nn.Module, settings: MotusSettings, *, tiny: bool) -> None:
-        tokenizer = None
-        if tiny:
-            from afp_adapters.openvla.tiny import make_tiny_tokenizer
+        self.states.set(policy, MotusState(settings, tiny=True, tokenizer=make_tiny_tokenizer()))
+        self._layout(policy)  # validate the packing now
 
-            tokenizer = make_tiny_tokenizer()
-        object.__setattr__(policy, self.state_attr, {"settings": settings, "tokenizer": tokenizer, "tiny": tiny})
-
-    def _state(self, policy: nn.Module) -> dict[str, Any]:
-        state = getattr(policy, self.state_attr, None)
-        if state is None:
-            raise RuntimeError("this policy was not built or loaded by the motus adapter")
-        return state
+    def _attach_real(self, policy: nn.Module, settings: MotusSettings, fields: Mapping[str, Any],
+                     opts: Mapping[str, Any]) -> None:
+        if getattr(policy.config, "extended_chunkwise_enabled", False):
+            raise ValueError("Motus's extended_chunkwise training is not supported by the afp adapter "
+                             "(set extended_chunkwise_enabled=false)")
+        keep = {k: opts[k] for k in ("motus_root", "t5_checkpoint", "t5_tokenizer", "text_len", "text_dtype")
+                if opts.get(k) is not None}
+        if keep.get("motus_root"):
+            keep["motus_root"] = str(Path(keep["motus_root"]).expanduser().resolve())
+        device = next(policy.parameters()).device
+        self.states.set(policy, MotusState(settings, tiny=False, text=ckpt.MotusText(fields, keep, device),
+                                           fields=dict(fields), options=keep))
+        self._layout(policy)
 
     def load_policy(self, path: str, dataset_meta: Any | None = None, **kwargs: Any) -> nn.Module:
-        """A folder written by :meth:`save_policy` (tiny), or a Motus checkpoint with a Motus clone."""
+        """A folder written by :meth:`save_policy` (tiny or real), or a Motus checkpoint with a Motus clone."""
         p = Path(path)
-        if (p / TINY_MARKER).is_file():
-            from safetensors.torch import load_file
-
-            from afp_adapters.motus.tiny import TinyMotus, TinyMotusConfig
-
-            meta = json.loads((p / TINY_MARKER).read_text())
-            policy = TinyMotus(TinyMotusConfig(**meta["config"]))
-            missing, unexpected = policy.load_state_dict(load_file(str(p / "model.safetensors")), strict=False)
-            frozen = ("vlm_model.", "video_model.vae.")
-            if unexpected or any(not k.startswith(frozen) for k in missing):
-                raise ValueError(f"{p} does not match the tiny Motus: missing {missing}, unexpected {unexpected}")
-            self._attach(policy, MotusSettings(**meta["settings"]), tiny=True)
-            return policy
-        module = _import_motus(kwargs.get("motus_root"))
-        cfg_file = Path(kwargs.get("motus_config") or p / "motus_config.json")
-        if not cfg_file.is_file():
-            raise FileNotFoundError(f"no Motus config at {cfg_file}: pass policy.motus_config (JSON of MotusConfig fields)")
-        policy = module.Motus(module.MotusConfig(**json.loads(cfg_file.read_text())))
-        policy.load_checkpoint(str(p))
-        if dataset_meta is None:
-            raise ValueError("fine-tuning a Motus checkpoint needs the dataset's metadata")
-        settings, _ = self._settings(dataset_meta, kwargs)
-        self._attach(policy, settings, tiny=False)
+        if (p / ckpt.TINY_MARKER).is_file():
+            return self._load_tiny(p)
+        if not (p / ckpt.WEIGHTS_FILE).is_file():
+            raise MotusSetupError(f"{p} is neither a Motus checkpoint ({ckpt.WEIGHTS_FILE}) nor a folder saved by "
+                                  "afp's motus adapter")
+        saved = json.loads((p / ckpt.AFP_FILE).read_text()) if (p / ckpt.AFP_FILE).is_file() else {}
+        opts = {**saved.get("options", {}), **{k: v for k, v in kwargs.items() if k != "tiny"}}
+        if saved.get("settings"):
+            settings = MotusSettings(**saved["settings"])
+            dims = (len(settings.state_mean), len(settings.action_mean))
+        elif dataset_meta is not None:
+            settings, dims = settings_for(dataset_meta, opts)
+        else:
+            raise ValueError(f"{p} is a Motus checkpoint without afp settings: pass the dataset's metadata")
+        policy, fields = ckpt.load_real(p, opts, dims)
+        self._attach_real(policy, settings, fields, opts)
         return policy
 
-    # -- protocol -------------------------------------------------------------------------------
-    def trainable_parameters(self, policy: nn.Module) -> list[tuple[str, nn.Parameter]]:
-        return [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+    def _load_tiny(self, p: Path) -> nn.Module:
+        from safetensors.torch import load_file
 
+        from afp_adapters.motus.tiny import TinyMotus, TinyMotusConfig
+
+        meta = json.loads((p / ckpt.TINY_MARKER).read_text())
+        policy = TinyMotus(TinyMotusConfig(**meta["config"]))
+        state = load_file(str(p / "model.safetensors"))
+        if (p / "frozen.safetensors").is_file():
+            state.update(load_file(str(p / "frozen.safetensors")))
+        missing, unexpected = policy.load_state_dict(state, strict=False)
+        if unexpected or missing:
+            raise ValueError(f"{p} does not match the tiny Motus: missing {missing}, unexpected {unexpected}")
+        self._attach_tiny(policy, MotusSettings(**meta["settings"]))
+        return policy
+
+    def save_policy(self, policy: nn.Module, path: str) -> None:
+        """Tiny: ``model.safetensors`` + ``frozen.safetensors`` + ``afp_motus_tiny.json``. Real: Motus's own
+        ``mp_rank_00_model_states.pt`` plus ``motus_config.json`` and ``afp_motus.json``, which its load reads."""
+        policy = unwrap_policy(policy)
+        state = self.states.get(policy)
+        out = Path(path)
+        out.mkdir(parents=True, exist_ok=True)
+        if not state.tiny:
+            ckpt.save_real(policy, out, state.fields, {"settings": asdict(state.settings), "options": state.options})
+            return
+        from safetensors.torch import save_file
+
+        sd = policy.state_dict()
+        save_file({k: v.detach().cpu().contiguous() for k, v in sd.items() if not k.startswith(FROZEN_PREFIXES)},
+                  str(out / "model.safetensors"))
+        save_file({k: v.detach().cpu().contiguous() for k, v in sd.items() if k.startswith(FROZEN_PREFIXES)},
+                  str(out / "frozen.safetensors"))
+        (out / ckpt.TINY_MARKER).write_text(json.dumps(
+            {"config": policy.config.to_dict(), "settings": asdict(state.settings)}, indent=2))
+
+    # -- structure ------------------------------------------------------------------------------
     def camera_keys(self, policy: nn.Module) -> list[str]:
-        return list(self._state(policy)["settings"].camera_keys)
+        return list(self.states.get(policy).settings.camera_keys)
 
     def delta_timestamps(self, policy: nn.Module, dataset_meta: Any) -> dict[str, list[float]] | None:
+        """Motus's sampling: actions at frames t+g..t+chunk*g, video at t and every ``ratio``-th action's frame."""
         cfg = policy.config
         fps = float(getattr(dataset_meta, "fps", 0) or 0)
         if fps <= 0:
             raise ValueError("the dataset metadata has no fps; Motus needs future frames and an action chunk")
+        g = int(getattr(cfg, "global_downsample_rate", 1) or 1)
         ratio = int(cfg.video_action_freq_ratio)
-        frames = [i * ratio / fps for i in range(int(cfg.num_video_frames) + 1)]
+        frames = [0.0] + [(i + 1) * ratio * g / fps for i in range(int(cfg.num_video_frames))]
         delta = {cam: frames for cam in self.camera_keys(policy)}
-        delta["action"] = [i / fps for i in range(int(cfg.action_chunk_size))]
+        delta["action"] = [(i + 1) * g / fps for i in range(int(cfg.action_chunk_size))]
         return delta
 
     def _layout(self, policy: nn.Module) -> tuple[int, int, list[CameraSlot]]:
-        cfg = policy.config
-        h, w = int(cfg.video_height), int(cfg.video_width)
-        if h % CELL_PX or w % CELL_PX:
-            raise ValueError(f"Motus video size {h}x{w} must be a multiple of {CELL_PX} pixels (VAE 16x, 2x2 patches)")
-        rows, cols = h // CELL_PX, w // CELL_PX
-        settings: MotusSettings = self._state(policy)["settings"]
-        return rows, cols, pack_layout(self.camera_keys(policy), rows, cols, settings.head_rows)
+        rows, cols = grid_shape(int(policy.config.video_height), int(policy.config.video_width))
+        settings = self.states.get(policy).settings
+        return rows, cols, pack_layout(settings.camera_keys, rows, cols, settings.head_rows)
 
     def token_grid(self, policy: nn.Module, batch: Mapping[str, Any] | None = None) -> TokenGrid:
         rows, cols, slots = self._layout(policy)
@@ -259,37 +234,47 @@ class MotusAdapter:
                           row_stride=cols) for s in slots]
         return TokenGrid(tuple(views))
 
-    def _segment_rows(self, policy: nn.Module) -> torch.Tensor:
-        """Rows of the query tokens *within* the action segment [state, actions, registers]."""
-        chunk = int(policy.config.action_chunk_size)
-        if self._state(policy)["settings"].query_rows == "segment":
-            return torch.arange(1 + chunk + int(getattr(policy.config, "num_registers", 0)))
-        return torch.arange(1, 1 + chunk)
+    def segment_rows(self, policy: nn.Module) -> torch.Tensor:
+        """Rows of the query tokens *within* the action segment ``[state?, actions, registers]``."""
+        cfg = policy.config
+        chunk = int(cfg.action_chunk_size)
+        expert_cfg = getattr(policy.action_expert, "config", None)
+        registers = int(getattr(expert_cfg, "num_registers", getattr(cfg, "num_registers", 0)) or 0)
+        state = 0 if getattr(cfg, "training_mode", "finetune") == "pretrain" else 1
+        if self.states.get(policy).settings.query_rows == "segment":
+            return torch.arange(state + chunk + registers)
+        return torch.arange(state, state + chunk)
+
+    def _blocks(self, policy: nn.Module) -> list[nn.Module]:
+        try:
+            return list(policy.video_model.wan_model.blocks)
+        except AttributeError as e:
+            raise TypeError(f"{type(policy).__name__} is not a Motus model (expected video_model.wan_model.blocks)") from e
+
+    def trained_layers(self, policy: nn.Module) -> list[int]:
+        """Layers whose video, action or understanding block trains (all of them when Motus fine-tunes)."""
+        out = []
+        for i, wb in enumerate(self._blocks(policy)):
+            blocks = [wb, policy.action_expert.blocks[i], policy.und_expert.blocks[i]]
+            if any(p.requires_grad for b in blocks for p in b.parameters()):
+                out.append(i)
+        return out
 
     # -- preprocessing --------------------------------------------------------------------------
     def pack_frames(self, policy: nn.Module, images: Mapping[str, torch.Tensor]) -> torch.Tensor:
         """Cameras ``[B, T, 3, h, w]`` -> packed frames ``[B, T, 3, H, W]`` (black where no camera is)."""
         rows, cols, slots = self._layout(policy)
-        first = images[slots[0].camera]
-        b, t = first.shape[:2]
-        canvas = first.new_zeros(b, t, 3, rows * CELL_PX, cols * CELL_PX)
-        for s in slots:
-            img = images[s.camera]
-            if img.dim() != 5 or img.shape[2] != 3 or img.shape[:2] != (b, t):
-                raise ValueError(f"{s.camera} must be [B={b}, T={t}, 3, H, W], got {tuple(img.shape)}")
-            fitted = fit_into(img.reshape(b * t, *img.shape[2:]).float(), s.rows * CELL_PX, s.cols * CELL_PX)
-            y, x = s.top * CELL_PX, s.left * CELL_PX
-            canvas[:, :, :, y : y + fitted.shape[-2], x : x + fitted.shape[-1]] = fitted.view(b, t, *fitted.shape[1:])
-        return canvas
+        return pack_frames(slots, cols, rows, images)
 
     def preprocess(self, policy: nn.Module, batch: dict[str, Any]) -> dict[str, Any]:
-        state = self._state(policy)
-        settings: MotusSettings = state["settings"]
+        state = self.states.get(policy)
+        settings = state.settings
         cfg = policy.config
         device = next(policy.parameters()).device
-        for key in (*settings.camera_keys, "observation.state", "action", "task"):
+        need = [*settings.camera_keys, "observation.state", "action", "task"]
+        for key in need:
             if key not in batch:
-                raise KeyError(f"batch has no {key!r}; Motus needs {settings.camera_keys + ['observation.state', 'action', 'task']}")
+                raise KeyError(f"batch has no {key!r}; Motus needs {need}")
         frames = int(cfg.num_video_frames) + 1
         images = {}
         for cam in settings.camera_keys:
@@ -309,154 +294,75 @@ class MotusAdapter:
             act = act.unsqueeze(1)
         if act.shape[1] != cfg.action_chunk_size:
             raise ValueError(f"action chunk has {act.shape[1]} steps; Motus needs {cfg.action_chunk_size}")
-        norm = lambda x, m, s: (x - torch.tensor(m, device=device)) / torch.tensor(s, device=device).clamp(min=1e-6)  # noqa: E731
         out: dict[str, Any] = {
             "first_frame": packed[:, 0], "video_frames": packed[:, 1:],
-            "state": norm(st, settings.state_mean, settings.state_std),
-            "actions": norm(act, settings.action_mean, settings.action_std),
+            "state": normalize(st, settings, "state"), "actions": normalize(act, settings, "action"),
         }
-        if "language_embeddings" in batch and "vlm_inputs" in batch:  # real Motus: pre-encoded, as its datasets
+        if "language_embeddings" in batch and "vlm_inputs" in batch:  # pre-encoded, as Motus's own datasets
             out["language_embeddings"], out["vlm_inputs"] = batch["language_embeddings"], batch["vlm_inputs"]
             return out
-        tok = state["tokenizer"]
-        if tok is None:
-            raise KeyError("a real Motus needs pre-encoded 'language_embeddings' (T5) and 'vlm_inputs' in the batch")
-        tasks = [batch["task"]] if isinstance(batch["task"], str) else list(batch["task"])
-        enc = tok([t.lower() for t in tasks], padding="longest", truncation=True, max_length=settings.max_text_len,
-                  return_tensors="pt")
+        tasks = task_strings(batch)
+        if state.text is not None:  # real Motus: its own T5 and Qwen3-VL processor
+            out["language_embeddings"] = state.text.language_embeddings(tasks)
+            out["vlm_inputs"] = state.text.vlm_inputs(tasks, packed[:, 0])
+            return out
+        enc = state.tokenizer([t.lower() for t in tasks], padding="longest", truncation=True,
+                              max_length=settings.max_text_len, return_tensors="pt")
         ids, mask = enc.input_ids.to(device), enc.attention_mask.to(device)
         out["language_embeddings"] = policy.encode_language(ids)
         out["vlm_inputs"] = {"input_ids": ids, "attention_mask": mask}
         return out
 
-    # -- capture and forward --------------------------------------------------------------------
-    def _blocks(self, policy: nn.Module) -> list[nn.Module]:
-        try:
-            return list(policy.video_model.wan_model.blocks)
-        except AttributeError as e:
-            raise TypeError(f"{type(policy).__name__} is not a Motus model (expected video_model.wan_model.blocks)") from e
-
-    def probed_layers(self, policy: nn.Module) -> list[int]:
-        """Layers whose video, action or understanding block trains (all of them when Motus fine-tunes)."""
-        out = []
-        for i, wb in enumerate(self._blocks(policy)):
-            blocks = [wb, policy.action_expert.blocks[i], policy.und_expert.blocks[i]]
-            if any(p.requires_grad for b in blocks for p in b.parameters()):
-                out.append(i)
-        return out
-
-    @contextmanager
-    def capture(self, policy: nn.Module) -> Iterator[LayerProbes]:
-        grid = self.token_grid(policy)
-        cols = grid.key_indices()
-        seg_rows = self._segment_rows(policy)
-        record = LayerProbes()
-        handles: list[Any] = []
+    # -- capture and loss -----------------------------------------------------------------------
+    def attention_capture(self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
+                          ) -> ContextManager[AttentionRecord]:
+        """Hooks on every trained layer's video ``self_attn`` (see :mod:`afp_adapters.motus.capture`)."""
+        policy = unwrap_policy(policy)
         blocks = self._blocks(policy)
-        try:
-            for idx in self.probed_layers(policy):
-                handles.extend(_hook_joint_attention(blocks[idx].self_attn, idx, record, seg_rows, cols))
-            yield record
-        finally:
-            for h in handles:
-                h.remove()
+        attns = [(i, blocks[i].self_attn) for i in self.trained_layers(policy)]
+        return recording(self.token_grid(policy), reference, joint_attention(attns, self.segment_rows(policy)))
 
-    def forward(self, policy: nn.Module, batch: Mapping[str, Any], *, capture: bool = True) -> AdapterOutput:
-        grid = self.token_grid(policy)
-        inputs = {k: batch[k] for k in ("first_frame", "video_frames", "state", "actions", "language_embeddings", "vlm_inputs")}
-        if capture:
-            with self.capture(policy) as rec:
-                out = policy.training_step(**inputs)
-            layer_att = rec.stacked()
-            attention = layer_att.mean(dim=0)
-            check_capture_has_grad(attention, "motus")
-            check_attention(attention, grid)
-        else:
-            out = policy.training_step(**inputs)
-            layer_att = attention = None
-        loss = out["loss"] if isinstance(out, Mapping) else out
-        info = {k: float(v) for k, v in out.items() if k != "loss" and torch.is_tensor(v) and v.numel() == 1} \
-            if isinstance(out, Mapping) else {}
-        return AdapterOutput(loss, attention, grid, layer_att, info)
+    def policy_loss(self, policy: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
+        """Motus's own ``training_step`` (video + action flow matching); it names the sum ``total_loss``."""
+        out = unwrap_policy(policy).training_step(**{k: batch[k] for k in STEP_INPUTS})
+        if not isinstance(out, Mapping):
+            return out, {}
+        loss = out["loss"] if "loss" in out else out["total_loss"]
+        return loss, {k: v for k, v in out.items() if k not in ("loss", "total_loss")}
 
-    def save_policy(self, policy: nn.Module, path: str) -> None:
-        """Tiny: ``model.safetensors`` + ``afp_motus_tiny.json`` (config, cameras, normalisation). A real
-        Motus is saved the way Motus saves (``mp_rank_00_model_states.pt`` with a ``module`` state dict)."""
-        from dataclasses import asdict
-
-        out = Path(path)
-        out.mkdir(parents=True, exist_ok=True)
-        state = self._state(policy)
-        if state["tiny"]:
-            from safetensors.torch import save_file
-
-            tensors = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()
-                       if not k.startswith(("vlm_model.", "video_model.vae."))}
-            save_file(tensors, str(out / "model.safetensors"))
-            frozen = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()
-                      if k.startswith(("vlm_model.", "video_model.vae."))}
-            save_file(frozen, str(out / "frozen.safetensors"))
-            (out / TINY_MARKER).write_text(json.dumps(
-                {"config": policy.config.to_dict(), "settings": asdict(state["settings"])}, indent=2))
-            return
-        out_file = out / "mp_rank_00_model_states.pt"
-        torch.save({"module": policy.state_dict()}, out_file)
-        (out / "afp_motus.json").write_text(json.dumps({"settings": asdict(state["settings"])}, indent=2))
-
-    def describe(self, policy: nn.Module | None = None) -> dict[str, Any]:
-        d: dict[str, Any] = {
-            "name": self.name,
-            "attention": "probe from q/k read by hooks on video_model.wan_model.blocks[i].self_attn (flash attention untouched)",
-            "query_rows": "action tokens of [state, actions, registers]",
-            "image_tokens": "first latent frame; cameras packed as sub-rectangles (row_stride = grid width)",
-        }
+    def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
+        info: dict[str, Any] = {}
         if policy is not None:
-            d["token_grid"] = self.token_grid(policy).to_dict()
-            d["probed_layers"] = self.probed_layers(policy)
-        return d
+            policy = unwrap_policy(policy)
+            grid = self.token_grid(policy)
+            state = self.states.get(policy)
+            info = {
+                "tiny": state.tiny,
+                "trained_layers": self.trained_layers(policy),
+                "cameras": self.camera_keys(policy),
+                "tokens_per_camera": {v.camera: f"{v.rows}x{v.cols}" for v in grid.views},
+                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
+                "extra": {"token_grid": grid.to_dict(), "query_rows": state.settings.query_rows,
+                          "normalization": state.settings.normalization},
+            }
+        return AdapterInfo(
+            name=self.name,
+            policy_class="models.motus.Motus (thu-ml/Motus)",
+            attention="video_model.wan_model.blocks[i].self_attn, the joint [video | action | und] attention "
+                      "(flash attention in Motus): probe from the q/k kept by hooks, full-key softmax",
+            query_rows="the action-chunk tokens of the action segment [state, actions, registers] "
+                       "(policy.query_rows=segment: the whole segment)",
+            layers="every layer whose video, action or understanding block trains (mean over layers, heads, rows)",
+            image_fit="cameras packed into one video_height x video_width frame (head on top 2/3, wrists below), "
+                      "each resized keeping aspect with centred padding into its slot; tokens of the first latent "
+                      "frame, 32 px per token",
+            checkpoint_format="motus",
+            loader="afp_adapters.motus.adapter:load_saved",
+            loader_needs_afp=True,
+            **info,
+        )
 
 
-def _hook_joint_attention(attn: nn.Module, idx: int, record: LayerProbes, seg_rows: torch.Tensor,
-                          cols: torch.Tensor) -> list[Any]:
-    """Hooks on one Motus video ``self_attn``: probe the action rows of the joint attention."""
-    rope = getattr(sys.modules.get(type(attn).__module__), "rope_apply", None)
-    if rope is None:
-        raise TypeError(f"cannot find rope_apply next to {type(attn).__name__}; the probe needs the video RoPE")
-    names = ("x", "seq_lens", "grid_sizes", "freqs")
-    cache: dict[str, Any] = {}
-
-    def pre(_m: nn.Module, args: tuple, kwargs: dict) -> None:
-        call = dict(zip(names, args))
-        call.update(kwargs)
-        cache.clear()
-        cache.update(call)
-
-    def on_norm_k(_m: nn.Module, _inp: Any, out: torch.Tensor) -> None:
-        cache["k_video"] = out
-
-    def post(m: nn.Module, _args: tuple, _kwargs: dict, _out: Any) -> None:
-        with outside_checkpoint():  # Motus checkpoints whole MoT layers (activation_checkpointing)
-            _probe(m)
-
-    def _probe(m: nn.Module) -> None:
-        aq, ak = cache.get("action_q"), cache.get("action_k")
-        if aq is None or "k_video" not in cache:  # a call without action tokens
-            return  # a call without action tokens (e.g. video/understanding-only inference)
-        b, s = cache["x"].shape[:2]
-        n = int(m.num_heads)
-        k_video = rope(cache["k_video"].view(b, s, n, -1), cache["grid_sizes"], cache["freqs"])
-        keys = [k_video, ak]
-        if cache.get("und_k") is not None:
-            keys.append(cache["und_k"])
-        k = torch.cat([t.to(k_video.dtype) for t in keys], dim=1).transpose(1, 2)  # [B, n, L, d]
-        rows = seg_rows.to(aq.device)
-        q = aq.transpose(1, 2)[:, :, rows]  # the action tokens' queries
-        mask = cache.get("attn_mask")
-        res = probe_attention(q, k, rows + s if mask is not None else None, cols.to(aq.device), mask=mask,
-                              rows_already_selected=True)
-        record.add(res.attention, idx)
-        cache.clear()
-
-    return [attn.register_forward_pre_hook(pre, with_kwargs=True),
-            attn.norm_k.register_forward_hook(on_norm_k),
-            attn.register_forward_hook(post, with_kwargs=True)]
+def load_saved(path: str) -> nn.Module:
+    """Load a folder written by :meth:`MotusAdapter.save_policy` (the ``AdapterInfo.loader``)."""
+    return MotusAdapter().load_policy(path)

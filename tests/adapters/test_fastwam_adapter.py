@@ -41,28 +41,25 @@ def test_token_grid_packs_cameras_side_by_side(adapter, policy):
     assert adapter.query_rows(policy).tolist() == [64, 65, 66, 67]  # 2 latent frames x 32, then 4 actions
 
 
-def _record_joint_inputs(policy):
-    """Test-side recorder at the same hook point, installed before the adapter's (they nest)."""
+def _record_joint_inputs(policy, monkeypatch):
+    """Test-side recorder at the same hook point, on the class (the adapter's capture shadows the instance)."""
     seen = []
-    for layer in policy.model.mot.layers:
-        inner = layer._mixed_attention
+    cls = type(policy.model.mot.layers[0])
+    inner = cls._mixed_attention
 
-        def rec(q_cat, k_cat, v_cat, attention_mask, _inner=inner):
-            seen.append((q_cat, k_cat, attention_mask))
-            return _inner(q_cat=q_cat, k_cat=k_cat, v_cat=v_cat, attention_mask=attention_mask)
+    def rec(self, q_cat, k_cat, v_cat, attention_mask):
+        seen.append((q_cat, k_cat, attention_mask))
+        return inner(self, q_cat=q_cat, k_cat=k_cat, v_cat=v_cat, attention_mask=attention_mask)
 
-        layer.__dict__["_mixed_attention"] = rec
+    monkeypatch.setattr(cls, "_mixed_attention", rec)
     return seen
 
 
-def test_probe_equals_full_softmax_rows_with_gradients(adapter, policy, batch):
-    seen = _record_joint_inputs(policy)
-    try:
-        torch.manual_seed(0)
-        out = adapter.forward(policy, batch)
-    finally:
-        for layer in policy.model.mot.layers:
-            layer.__dict__.pop("_mixed_attention", None)
+def test_probe_equals_full_softmax_rows_with_gradients(adapter, policy, batch, monkeypatch):
+    seen = _record_joint_inputs(policy, monkeypatch)
+    torch.manual_seed(0)
+    out = adapter.forward(policy, batch)
+    monkeypatch.undo()
     heads = policy.model.mot.num_heads
     rows, cols = adapter.query_rows(policy), adapter.token_grid(policy).key_indices()
     assert len(seen) == len(policy.model.mot.layers) == out.layer_attention.shape[0]
@@ -102,7 +99,7 @@ def test_capture_changes_nothing_and_leaves_nothing_behind(adapter, policy, batc
     assert torch.equal(with_cap, without)
     assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
     with pytest.raises(RuntimeError, match="boom"):
-        with adapter.capture(policy):
+        with adapter.attention_capture(policy, batch):
             assert all("_mixed_attention" in layer.__dict__ for layer in policy.model.mot.layers)
             raise RuntimeError("boom")
     assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
@@ -166,3 +163,18 @@ def test_adapter_is_listed():
 
     spec = get_spec("fastwam")
     assert spec.status == "ok" and spec.extra == "lerobot"
+
+
+def test_describe_says_tiny_and_capture_matches_the_float64_reference(adapter, policy, batch):
+    from afp_adapters.fastwam.adapter import LOADER
+
+    info = adapter.describe(policy)
+    assert info.tiny is True and info.checkpoint_format == "lerobot" and info.loader_needs_afp
+    assert info.trained_layers == list(range(len(policy.model.mot.layers)))
+    bare = adapter.describe()
+    assert bare.loader == LOADER and not bare.loader_needs_afp and bare.tiny is None
+    with adapter.attention_capture(policy, batch, reference=True) as rec:
+        torch.manual_seed(0)
+        policy.forward(dict(batch))
+    diff = (rec.attention.double() - rec.reference_attention()).abs().max().item()
+    assert len(rec) == len(policy.model.mot.layers) and diff < 1e-5, diff

@@ -25,7 +25,7 @@ def adapter():
 
 @pytest.fixture(scope="module")
 def policy(adapter):
-    return adapter.build_policy(toy_meta(), {})
+    return adapter.build_policy(toy_meta(), {"tiny": True})
 
 
 def _meta3():
@@ -36,11 +36,11 @@ def _meta3():
 
 
 def test_real_motus_geometry_12x10_with_three_packed_cameras(adapter):
-    from afp_adapters.motus.adapter import pack_layout
+    from afp_adapters.motus.processor import pack_layout
 
     slots = pack_layout(CAMS3, 12, 10)
     assert [(s.top, s.left, s.rows, s.cols) for s in slots] == [(0, 0, 8, 10), (8, 0, 4, 5), (8, 5, 4, 5)]
-    pol = adapter.build_policy(_meta3(), {"video_height": 384, "video_width": 320})
+    pol = adapter.build_policy(_meta3(), {"tiny": True, "video_height": 384, "video_width": 320})
     grid = adapter.token_grid(pol)
     head, left, right = grid.views
     assert (head.offset, head.rows, head.cols, head.row_stride) == (0, 8, 10, 10)
@@ -61,7 +61,7 @@ def test_real_motus_geometry_12x10_with_three_packed_cameras(adapter):
 
 
 def test_packing_rejects_too_many_cameras():
-    from afp_adapters.motus.adapter import pack_layout
+    from afp_adapters.motus.processor import pack_layout
 
     with pytest.raises(ValueError, match="up to two wrist cameras"):
         pack_layout(["a", "b", "c", "d"], 12, 10)
@@ -123,7 +123,7 @@ def test_capture_changes_nothing_and_removes_its_hooks(adapter, policy):
     b = adapter.forward(policy, batch, capture=False).action_loss
     assert torch.equal(a, b) and hooks() == before
     with pytest.raises(RuntimeError, match="boom"):
-        with adapter.capture(policy):
+        with adapter.attention_capture(policy, batch):
             assert hooks() != before
             raise RuntimeError("boom")
     assert hooks() == before
@@ -145,7 +145,7 @@ def test_finetune_cli_losses_fall_and_policy_reloads(adapter, tmp_path):
     out = tmp_path / "run"
     args = ["finetune", "--adapter", "motus", "--dataset", str(toy_dataset()), "--masks", "feature",
             "--output-dir", str(out), "--steps", "40", "--batch-size", "2", "--seed", "0", "--no-progress",
-            "--set", "afp.lam=30", "--set", "optim.lr=0.001", "--set", "optim.weight_decay=0",
+            "--set", "policy.tiny=true", "--set", "afp.lam=30", "--set", "optim.lr=0.001", "--set", "optim.weight_decay=0",
             "--set", "log_every=10", "--set", "save_every=40"]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
@@ -153,7 +153,7 @@ def test_finetune_cli_losses_fall_and_policy_reloads(adapter, tmp_path):
     assert len(rows) == 4 and all(math.isfinite(r["action_loss"]) and math.isfinite(r["afp_loss"]) for r in rows)
     pol_dir = out / "policy"
     loaded = adapter.load_policy(str(pol_dir), toy_meta())
-    fresh = adapter.build_policy(toy_meta(), {})  # the same initialisation the run started from (seed 0)
+    fresh = adapter.build_policy(toy_meta(), {"tiny": True})  # the same initialisation the run started from (seed 0)
     act0, afp0 = evaluate(adapter, fresh)
     act1, afp1 = evaluate(adapter, loaded)
     print(f"motus e2e: loss {act0:.4f} -> {act1:.4f}, afp {afp0:.4f} -> {afp1:.4f}")
@@ -175,3 +175,34 @@ def test_adapter_is_listed():
 
     spec = get_spec("motus")
     assert spec.status == "ok" and spec.extra == "motus"
+
+
+def test_describe_says_tiny_and_capture_matches_the_float64_reference(adapter, policy):
+    info = adapter.describe(policy)
+    assert info.tiny is True and info.checkpoint_format == "motus" and info.loader_needs_afp
+    assert info.trained_layers == [0, 1] and info.tokens_per_camera == {
+        "observation.images.top": "4x10", "observation.images.wrist": "2x5"}
+    batch = adapter.preprocess(policy, raw_batch(adapter, policy, (0, 5)))
+    with adapter.attention_capture(policy, batch, reference=True) as rec:
+        torch.manual_seed(0)
+        adapter.policy_loss(policy, batch)
+    diff = (rec.attention.double() - rec.reference_attention()).abs().max().item()
+    assert len(rec) == 2 and diff < 1e-5, diff
+
+
+def test_no_checkpoint_and_no_tiny_is_a_clear_error(adapter, tmp_path):
+    from typer.testing import CliRunner
+
+    from afp.cli.main import app
+    from afp_adapters.motus.adapter import MotusSetupError
+
+    with pytest.raises(MotusSetupError, match="policy.motus_root.*policy.tiny=true"):
+        adapter.build_policy(toy_meta(), {})
+    res = CliRunner().invoke(app, ["finetune", "--adapter", "motus", "--dataset", str(toy_dataset()), "--masks",
+                                   "feature", "--output-dir", str(tmp_path / "run"), "--steps", "1", "--no-progress"])
+    # The trainer stops with the adapter's UserError (the CLI's mapping of UserError to exit code 2 is the
+    # CLI's; here the error itself and its message are what this adapter owns).
+    from afp.errors import UserError
+
+    assert isinstance(res.exception, MotusSetupError) and isinstance(res.exception, UserError), res.output
+    assert "policy.motus_root" in str(res.exception) and "policy.tiny=true" in str(res.exception)
