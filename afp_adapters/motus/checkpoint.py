@@ -208,9 +208,12 @@ class MotusText:
         def pad(t: torch.Tensor) -> torch.Tensor:
             return torch.cat([t, t.new_zeros(t.shape[0], longest - t.shape[1])], dim=1)
 
-        return {
+        out = {
             "input_ids": torch.cat([pad(x["input_ids"]) for x in items]).to(self.device),
             "attention_mask": torch.cat([pad(x["attention_mask"]) for x in items]).to(self.device),
             "pixel_values": torch.cat([x["pixel_values"] for x in items]).to(self.device),
             "image_grid_thw": torch.cat([x["image_grid_thw"] for x in items]).to(self.device),
         }
+        if all("mm_token_type_ids" in x for x in items):  # transformers 5 processors: the M-RoPE token types
+            out["mm_token_type_ids"] = torch.cat([pad(x["mm_token_type_ids"]) for x in items]).to(self.device)
+        return out
