@@ -74,7 +74,13 @@ class Motus(nn.Module):
         else:
             self.video_model = WanVideoModel.from_config(config.wan_config_path, config.vae_path,
                                                          precision=config.video_precision)
-        self.vlm_model = Qwen3VLForConditionalGeneration.from_pretrained(config.vlm_checkpoint_path, dtype=self.dtype)
+        if load:
+            self.vlm_model = Qwen3VLForConditionalGeneration.from_pretrained(config.vlm_checkpoint_path, dtype=self.dtype)
+        else:  # as Motus: the architecture from the folder's config, random weights
+            from transformers import AutoConfig
+
+            vlm_cfg = AutoConfig.from_pretrained(config.vlm_checkpoint_path)
+            self.vlm_model = Qwen3VLForConditionalGeneration._from_config(vlm_cfg, torch_dtype=self.dtype)
         self.vlm_model.requires_grad_(False)
         wan = self.video_model.wan_model
         wan_config = {"dim": wan.config.dim, "num_heads": wan.config.num_heads,
