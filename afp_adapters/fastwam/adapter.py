@@ -121,8 +121,9 @@ class FastWAMAdapter(AdapterBase):
 
             from afp_adapters.fastwam.tiny import load_frozen_parts, tiny_policy_class
 
+            cls = tiny_policy_class()  # imports lerobot's fastwam modules, which register its config type
             cfg = PreTrainedConfig.from_pretrained(str(p))
-            policy = tiny_policy_class().from_pretrained(str(p), config=cfg)
+            policy = cls.from_pretrained(str(p), config=cfg)
             load_frozen_parts(policy, p)
         else:
             from lerobot.configs.policies import PreTrainedConfig

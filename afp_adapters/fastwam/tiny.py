@@ -87,16 +87,26 @@ def tiny_frozen_parts(device: str = "cpu", seed: int = 1234) -> tuple[Any, Any, 
             WanTextEncoder(dtype=torch.float32, device=device, pretrained=text), tokenizer)
 
 
+DTYPES = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}
+
+
+def dtype_from_name(name: str) -> torch.dtype:
+    """FastWAMConfig.torch_dtype as a torch dtype (the names FastWAM accepts)."""
+    if name not in DTYPES:
+        raise ValueError(f"FastWAM torch_dtype must be one of {sorted(DTYPES)}, got {name!r}")
+    return DTYPES[name]
+
+
 def tiny_policy_class() -> type:
     """``FastWAMPolicy`` whose core-model builder uses the tiny frozen parts instead of downloading."""
-    from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy, _dtype_from_name
+    from lerobot.policies.fastwam.modeling_fastwam import FastWAMPolicy
     from lerobot.policies.fastwam.wan import ActionDiT, FastWAM, MoT, WanVideoDiT
 
     class TinyFastWAMPolicy(FastWAMPolicy):
         """LeRobot's FastWAM policy; only the downloaded, frozen VAE/text encoder/tokenizer are tiny."""
 
         def _build_core_model(self, config: Any) -> Any:
-            dtype = _dtype_from_name(config.torch_dtype)
+            dtype = dtype_from_name(config.torch_dtype)
             video_expert = WanVideoDiT(**config.video_dit_config).to(device=config.device, dtype=dtype)
             action_expert = ActionDiT(**config.action_dit_config).to(device=config.device, dtype=dtype)
             mot = MoT(mixtures={"video": video_expert, "action": action_expert},

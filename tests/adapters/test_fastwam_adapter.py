@@ -91,20 +91,6 @@ def _masks(adapter, policy):
     return {c: raw["observation.afp_mask." + c.split(".")[-1]] for c in adapter.camera_keys(policy)}
 
 
-def test_capture_changes_nothing_and_leaves_nothing_behind(adapter, policy, batch):
-    torch.manual_seed(1)
-    with_cap = adapter.forward(policy, batch, capture=True).action_loss
-    torch.manual_seed(1)
-    without = adapter.forward(policy, batch, capture=False).action_loss
-    assert torch.equal(with_cap, without)
-    assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
-    with pytest.raises(RuntimeError, match="boom"):
-        with adapter.attention_capture(policy, batch):
-            assert all("_mixed_attention" in layer.__dict__ for layer in policy.model.mot.layers)
-            raise RuntimeError("boom")
-    assert all("_mixed_attention" not in layer.__dict__ for layer in policy.model.mot.layers)
-
-
 def test_gradient_checkpointing_keeps_the_capture(adapter, batch):
     pol = adapter.build_policy(toy_meta(), {"tiny": True, "use_gradient_checkpointing": True,
                                             "mot_checkpoint_mixed_attn": True})
@@ -165,7 +151,8 @@ def test_adapter_is_listed():
     assert spec.status == "ok" and spec.extra == "lerobot"
 
 
-def test_describe_says_tiny_and_capture_matches_the_float64_reference(adapter, policy, batch):
+def test_describe_says_tiny_and_which_loader(adapter, policy):
+    # (grid, a-bar range/reference, gradient path, loss identity, cleanup, save/reload: afp.testing's contract suite)
     from afp_adapters.fastwam.adapter import LOADER
 
     info = adapter.describe(policy)
@@ -173,8 +160,3 @@ def test_describe_says_tiny_and_capture_matches_the_float64_reference(adapter, p
     assert info.trained_layers == list(range(len(policy.model.mot.layers)))
     bare = adapter.describe()
     assert bare.loader == LOADER and not bare.loader_needs_afp and bare.tiny is None
-    with adapter.attention_capture(policy, batch, reference=True) as rec:
-        torch.manual_seed(0)
-        policy.forward(dict(batch))
-    diff = (rec.attention.double() - rec.reference_attention()).abs().max().item()
-    assert len(rec) == len(policy.model.mot.layers) and diff < 1e-5, diff

@@ -109,26 +109,6 @@ def test_probe_equals_full_softmax_of_the_joint_attention(adapter, policy):
         assert float(a.abs().sum()) > 0
 
 
-def test_capture_changes_nothing_and_removes_its_hooks(adapter, policy):
-    batch = adapter.preprocess(policy, raw_batch(adapter, policy, (0, 5)))
-    modules = list(policy.modules())
-
-    def hooks():
-        return [(len(m._forward_hooks), len(m._forward_pre_hooks)) for m in modules]
-
-    before = hooks()
-    torch.manual_seed(1)
-    a = adapter.forward(policy, batch, capture=True).action_loss
-    torch.manual_seed(1)
-    b = adapter.forward(policy, batch, capture=False).action_loss
-    assert torch.equal(a, b) and hooks() == before
-    with pytest.raises(RuntimeError, match="boom"):
-        with adapter.attention_capture(policy, batch):
-            assert hooks() != before
-            raise RuntimeError("boom")
-    assert hooks() == before
-
-
 def test_trainable_parameters_are_the_three_experts(adapter, policy):
     names = [n for n, _ in adapter.trainable_parameters(policy)]
     assert any(n.startswith("video_model.wan_model.") for n in names)
@@ -177,17 +157,12 @@ def test_adapter_is_listed():
     assert spec.status == "ok" and spec.extra == "motus"
 
 
-def test_describe_says_tiny_and_capture_matches_the_float64_reference(adapter, policy):
+def test_describe_says_tiny_and_the_packed_layout(adapter, policy):
+    # (grid, a-bar range/reference, gradient path, loss identity, cleanup, save/reload: afp.testing's contract suite)
     info = adapter.describe(policy)
     assert info.tiny is True and info.checkpoint_format == "motus" and info.loader_needs_afp
     assert info.trained_layers == [0, 1] and info.tokens_per_camera == {
         "observation.images.top": "4x10", "observation.images.wrist": "2x5"}
-    batch = adapter.preprocess(policy, raw_batch(adapter, policy, (0, 5)))
-    with adapter.attention_capture(policy, batch, reference=True) as rec:
-        torch.manual_seed(0)
-        adapter.policy_loss(policy, batch)
-    diff = (rec.attention.double() - rec.reference_attention()).abs().max().item()
-    assert len(rec) == 2 and diff < 1e-5, diff
 
 
 def test_no_checkpoint_and_no_tiny_is_a_clear_error(adapter, tmp_path):
@@ -200,9 +175,5 @@ def test_no_checkpoint_and_no_tiny_is_a_clear_error(adapter, tmp_path):
         adapter.build_policy(toy_meta(), {})
     res = CliRunner().invoke(app, ["finetune", "--adapter", "motus", "--dataset", str(toy_dataset()), "--masks",
                                    "feature", "--output-dir", str(tmp_path / "run"), "--steps", "1", "--no-progress"])
-    # The trainer stops with the adapter's UserError (the CLI's mapping of UserError to exit code 2 is the
-    # CLI's; here the error itself and its message are what this adapter owns).
-    from afp.errors import UserError
-
-    assert isinstance(res.exception, MotusSetupError) and isinstance(res.exception, UserError), res.output
-    assert "policy.motus_root" in str(res.exception) and "policy.tiny=true" in str(res.exception)
+    assert res.exit_code == 2, res.output  # a UserError: one 'error:' line, no traceback
+    assert "policy.motus_root" in res.output and "policy.tiny=true" in res.output

@@ -21,8 +21,13 @@ STANDIN = Path(__file__).parent / "motus_standin"
 
 def _tiny_qwen3_vl(folder: Path) -> None:
     """A random Qwen3-VL (1 text layer, 1 vision block) and its processor, saved like a hub folder."""
-    from transformers import (Qwen2VLImageProcessor, Qwen3VLConfig, Qwen3VLForConditionalGeneration,
-                              Qwen3VLProcessor, Qwen3VLVideoProcessor)
+    from transformers import (
+        Qwen2VLImageProcessor,
+        Qwen3VLConfig,
+        Qwen3VLForConditionalGeneration,
+        Qwen3VLProcessor,
+        Qwen3VLVideoProcessor,
+    )
 
     from afp.kit.tiny_tokenizer import build_tiny_tokenizer
 
@@ -136,8 +141,9 @@ def test_finetune_reaches_real_motus_and_its_save_reloads(motus_config, tmp_path
 @pytest.mark.parametrize("kind", ["extended_prefix_isolation", "extended_chunk_causal"])
 def test_dict_masks_mean_what_motus_runs(motus_config, kind):
     """dict_mask_allowed equals the stand-in's multi-call execution of Motus's dict masks."""
-    from afp_adapters.motus.capture import dict_mask_allowed
     from wan.modules.model import WanSelfAttention
+
+    from afp_adapters.motus.capture import dict_mask_allowed
 
     lv, la, lu = 12, 9, 5
     mask = {"type": kind, "video_token_len": lv, "action_token_len": la, "und_token_len": lu,
