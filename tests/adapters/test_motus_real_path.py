@@ -159,3 +159,37 @@ def test_dict_masks_mean_what_motus_runs(motus_config, kind):
     ref = torch.softmax(scores.masked_fill(~allowed, float("-inf")), dim=-1) @ v.transpose(1, 2)
     assert torch.allclose(ran, ref.transpose(1, 2), atol=1e-10)
     assert not allowed[lv + 1, 8:lv].any() and allowed[lv + 1, :8].all()  # base actions: prefix video only
+
+
+def test_capture_reads_a_dict_mask_through_the_hooks(motus_config):
+    """A dict-masked joint attention call: the recorded a-bar is the prefix-only softmax Motus computes."""
+    from wan.modules.model import rope_apply
+
+    from afp_adapters.motus.adapter import MotusAdapter
+
+    adapter = MotusAdapter()
+    policy = adapter.build_policy(toy_meta(), {"motus_root": str(STANDIN), "motus_config": str(motus_config)})
+    attn = policy.video_model.wan_model.blocks[0].self_attn
+    grid = adapter.token_grid(policy)  # the first latent frame: 6 x 10 tokens
+    b, (f, h, w), n, d = 2, (2, 6, 10), attn.num_heads, attn.head_dim
+    lv, la, lu = f * h * w, 9, 5  # video, [state, 4 actions, 4 registers], understanding
+    torch.manual_seed(0)
+    x = torch.randn(b, lv, n * d)
+    aq, ak, av, uq, uk, uv = (torch.randn(b, length, n, d) for length in (la, la, la, lu, lu, lu))
+    grid_sizes = torch.tensor([[f, h, w]] * b)
+    freqs = policy.video_model.wan_model.freqs
+    mask = {"type": "extended_prefix_isolation", "video_token_len": lv, "action_token_len": la, "und_token_len": lu,
+            "prefix_video_token_len": h * w, "future_action_start": la, "future_action_end": la}
+    call = dict(action_q=aq, action_k=ak, action_v=av, und_q=uq, und_k=uk, und_v=uv)
+    with adapter.attention_capture(policy, {}, reference=True) as rec:
+        attn(x, torch.full((b,), lv + la + lu), grid_sizes, freqs, **call, attn_mask=mask)
+    with adapter.attention_capture(policy, {}) as unmasked:
+        attn(x, torch.full((b,), lv + la + lu), grid_sizes, freqs, **call)
+    k = torch.cat([rope_apply(attn.norm_k(attn.k(x)).view(b, lv, n, d), grid_sizes, freqs), ak, uk], 1).transpose(1, 2)
+    q = aq[:, 1:5].transpose(1, 2)  # the action tokens
+    scores = (q @ k.transpose(-1, -2)) / math.sqrt(d)
+    scores[..., h * w : lv] = float("-inf")  # prefix queries do not see the future video frame
+    ref = torch.softmax(scores, dim=-1)[..., grid.key_indices()].mean(dim=(1, 2))
+    assert (rec.attention - ref).abs().max() < 1e-5
+    assert (rec.attention.double() - rec.reference_attention()).abs().max() < 1e-5
+    assert (unmasked.attention - ref).abs().max() > 1e-3  # the mask mattered
