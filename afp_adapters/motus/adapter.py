@@ -143,8 +143,7 @@ class MotusAdapter(AdapterBase):
                 if opts.get(k) is not None}
         if keep.get("motus_root"):
             keep["motus_root"] = str(Path(keep["motus_root"]).expanduser().resolve())
-        device = next(policy.parameters()).device
-        self.states.set(policy, MotusState(settings, tiny=False, text=ckpt.MotusText(fields, keep, device),
+        self.states.set(policy, MotusState(settings, tiny=False, text=ckpt.MotusText(fields, keep),
                                            fields=dict(fields), options=keep))
         self._layout(policy)
 
@@ -303,7 +302,7 @@ class MotusAdapter(AdapterBase):
             return out
         tasks = task_strings(batch)
         if state.text is not None:  # real Motus: its own T5 and Qwen3-VL processor
-            out["language_embeddings"] = state.text.language_embeddings(tasks)
+            out["language_embeddings"] = state.text.language_embeddings(tasks, device)
             out["vlm_inputs"] = state.text.vlm_inputs(tasks, packed[:, 0])
             return out
         enc = state.tokenizer([t.lower() for t in tasks], padding="longest", truncation=True,

@@ -143,42 +143,45 @@ def save_real(policy: nn.Module, path: str | Path, fields: Mapping[str, Any], af
 class MotusText:
     """Motus's two text inputs from task strings: T5 embeddings (video expert) and VLM inputs (und expert)."""
 
-    def __init__(self, fields: Mapping[str, Any], options: Mapping[str, Any], device: torch.device) -> None:
+    def __init__(self, fields: Mapping[str, Any], options: Mapping[str, Any]) -> None:
         wan = Path(str(fields.get("wan_checkpoint_path") or ""))
         self.t5_checkpoint = str(options.get("t5_checkpoint") or wan / T5_CHECKPOINT)
         self.t5_tokenizer = str(options.get("t5_tokenizer") or wan / T5_TOKENIZER)
         self.vlm_path = str(fields.get("vlm_checkpoint_path") or "")
         self.text_len = int(options.get("text_len", 512))
-        name = options.get("text_dtype") or ("bfloat16" if device.type == "cuda" else "float32")
-        self.dtype = getattr(torch, str(name))
-        self.device = device
+        self.dtype_name = options.get("text_dtype")
         self._t5: Any = None
+        self._t5_device: torch.device | None = None
         self._processor: Any = None
         self._cache: dict[str, torch.Tensor] = {}
 
-    def _encoder(self) -> Any:
+    def _encoder(self, device: torch.device) -> Any:
+        """Motus's T5 encoder, built on first use on the policy's device (the trainer moves the policy first)."""
         if self._t5 is None:
             for what, p in (("T5 checkpoint", self.t5_checkpoint), ("T5 tokenizer", self.t5_tokenizer)):
                 if not Path(p).exists():
                     raise FileNotFoundError(f"Motus's {what} is not at {p}: set wan_checkpoint_path in the Motus "
                                             f"config or pass --set policy.{'t5_checkpoint' if 'checkpoint' in what else 't5_tokenizer'}=PATH")
             t5 = importlib.import_module("wan.modules.t5")
-            self._t5 = t5.T5EncoderModel(text_len=self.text_len, dtype=self.dtype, device=str(self.device),
+            dtype = getattr(torch, str(self.dtype_name or ("bfloat16" if device.type == "cuda" else "float32")))
+            self._t5 = t5.T5EncoderModel(text_len=self.text_len, dtype=dtype, device=str(device),
                                          checkpoint_path=self.t5_checkpoint, tokenizer_path=self.t5_tokenizer)
+            self._t5_device = device
         return self._t5
 
     @torch.no_grad()
-    def language_embeddings(self, tasks: list[str]) -> torch.Tensor:
+    def language_embeddings(self, tasks: list[str], device: torch.device) -> torch.Tensor:
         """``[B, text_len, dim]``: each task's T5 embedding, zero-padded (Motus's collate)."""
         todo = [t for t in dict.fromkeys(tasks) if t not in self._cache]
         if todo:
-            for t, emb in zip(todo, self._encoder()(todo, str(self.device))):
+            encoder = self._encoder(device)
+            for t, emb in zip(todo, encoder(todo, str(self._t5_device))):
                 self._cache[t] = emb.detach().float().cpu()
         out = []
         for t in tasks:
             e = self._cache[t][: self.text_len]
             out.append(torch.cat([e, e.new_zeros(self.text_len - e.shape[0], e.shape[1])]))
-        return torch.stack(out).to(self.device)
+        return torch.stack(out).to(device)
 
     def processor(self) -> Any:
         if self._processor is None:
@@ -192,10 +195,13 @@ class MotusText:
 
     @torch.no_grad()
     def vlm_inputs(self, tasks: list[str], first_frames: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Qwen3-VL inputs of (first frame, instruction) per sample, right-padded with zeros like Motus's collate."""
+        """Qwen3-VL inputs of (first frame, instruction) per sample, right-padded with zeros like Motus's collate.
+
+        On the frames' device (the policy's, after the trainer moved it)."""
         from PIL import Image
 
         proc = self.processor()
+        device = first_frames.device
         items = []
         for task, frame in zip(tasks, first_frames):
             arr = (frame.detach().float().clamp(0, 1) * 255).round().to(torch.uint8).permute(1, 2, 0).cpu().numpy()
@@ -209,11 +215,11 @@ class MotusText:
             return torch.cat([t, t.new_zeros(t.shape[0], longest - t.shape[1])], dim=1)
 
         out = {
-            "input_ids": torch.cat([pad(x["input_ids"]) for x in items]).to(self.device),
-            "attention_mask": torch.cat([pad(x["attention_mask"]) for x in items]).to(self.device),
-            "pixel_values": torch.cat([x["pixel_values"] for x in items]).to(self.device),
-            "image_grid_thw": torch.cat([x["image_grid_thw"] for x in items]).to(self.device),
+            "input_ids": torch.cat([pad(x["input_ids"]) for x in items]).to(device),
+            "attention_mask": torch.cat([pad(x["attention_mask"]) for x in items]).to(device),
+            "pixel_values": torch.cat([x["pixel_values"] for x in items]).to(device),
+            "image_grid_thw": torch.cat([x["image_grid_thw"] for x in items]).to(device),
         }
         if all("mm_token_type_ids" in x for x in items):  # transformers 5 processors: the M-RoPE token types
-            out["mm_token_type_ids"] = torch.cat([pad(x["mm_token_type_ids"]) for x in items]).to(self.device)
+            out["mm_token_type_ids"] = torch.cat([pad(x["mm_token_type_ids"]) for x in items]).to(device)
         return out
