@@ -177,3 +177,24 @@ def test_no_checkpoint_and_no_tiny_is_a_clear_error(adapter, tmp_path):
                                    "feature", "--output-dir", str(tmp_path / "run"), "--steps", "1", "--no-progress"])
     assert res.exit_code == 2, res.output  # a UserError: one 'error:' line, no traceback
     assert "policy.motus_root" in res.output and "policy.tiny=true" in res.output
+
+
+def test_normalization_options():
+    import types
+
+    from afp_adapters.motus.processor import normalize, settings_for
+
+    feats = {"observation.images.top": {"dtype": "image", "shape": (48, 48, 3)},
+             "observation.state": {"dtype": "float32", "shape": (2,)}, "action": {"dtype": "float32", "shape": (2,)}}
+    stats = {k: {"mean": [1.0, 2.0], "std": [2.0, 4.0], "min": [-3.0, 0.0], "max": [5.0, 4.0]}
+             for k in ("observation.state", "action")}
+    meta = types.SimpleNamespace(features=feats, stats=stats, fps=10)
+    x = torch.tensor([[-3.0, 0.0], [5.0, 4.0]])
+    s, dims = settings_for(meta, {"normalization": "min_max"})
+    assert dims == (2, 2) and torch.allclose(normalize(x, s, "action"), torch.tensor([[-1.0, -1.0], [1.0, 1.0]]))
+    s, _ = settings_for(meta, {})
+    assert torch.allclose(normalize(x, s, "state"), torch.tensor([[-2.0, -0.5], [2.0, 0.5]]))
+    s, _ = settings_for(meta, {"normalization": "none"})
+    assert torch.equal(normalize(x, s, "state"), x)
+    with pytest.raises(ValueError, match="policy.normalization"):
+        settings_for(meta, {"normalization": "zscore"})

@@ -193,3 +193,17 @@ def test_capture_reads_a_dict_mask_through_the_hooks(motus_config):
     assert (rec.attention - ref).abs().max() < 1e-5
     assert (rec.attention.double() - rec.reference_attention()).abs().max() < 1e-5
     assert (unmasked.attention - ref).abs().max() > 1e-3  # the mask mattered
+
+
+def test_pretrain_mode_has_no_state_token_or_registers(motus_config):
+    from afp_adapters.motus.adapter import MotusAdapter
+
+    adapter = MotusAdapter()
+    policy = adapter.build_policy(toy_meta(), {"motus_root": str(STANDIN), "motus_config": str(motus_config),
+                                               "training_mode": "pretrain"})
+    assert policy.action_expert.config.num_registers == 0
+    assert adapter.segment_rows(policy).tolist() == [0, 1, 2, 3]  # the chunk itself
+    batch = adapter.preprocess(policy, raw_batch(adapter, policy, (0, 5)))
+    with adapter.attention_capture(policy, batch, reference=True) as rec:
+        adapter.policy_loss(policy, batch)
+    assert len(rec) == 2 and (rec.attention.double() - rec.reference_attention()).abs().max() < 1e-5
