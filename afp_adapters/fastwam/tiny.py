@@ -57,7 +57,7 @@ def tiny_policy_overrides(action_dim: int, proprio_dim: int | None) -> dict[str,
 @functools.lru_cache(maxsize=1)
 def tokenizer_dir() -> str:
     """A folder holding the character-level tokenizer (``WanTokenizer`` loads tokenizers by path)."""
-    from afp_adapters.openvla.tiny import make_tiny_tokenizer
+    from afp.kit.tiny_text import make_tiny_tokenizer
 
     root = Path(tempfile.mkdtemp(prefix="afp-tiny-tokenizer-"))
     atexit.register(shutil.rmtree, root, ignore_errors=True)

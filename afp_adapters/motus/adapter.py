@@ -128,8 +128,7 @@ class MotusAdapter(AdapterBase):
         return policy
 
     def _attach_tiny(self, policy: nn.Module, settings: MotusSettings) -> None:
-        # TODO(kit): afp.kit.tiny_text.make_tiny_tokenizer once it is on main (adapters must not import each other).
-        from afp_adapters.openvla.tiny import make_tiny_tokenizer
+        from afp.kit.tiny_text import make_tiny_tokenizer
 
         self.states.set(policy, MotusState(settings, tiny=True, tokenizer=make_tiny_tokenizer()))
         self._layout(policy)  # validate the packing now
