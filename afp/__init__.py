@@ -13,12 +13,11 @@ Importing afp stays light: no transformers, lerobot or robosuite until an adapte
 
 from __future__ import annotations
 
+from afp import metrics  # noqa: E402  (light: numpy + torch; POT is imported inside emd)
 from afp.grounding import GroundingLoss, afp_loss, pool_mask_to_grid
 from afp.pcgrad import PCGradStats, afp_backward
 from afp.plugins import get_adapter, list_adapters
 from afp.protocol import AdapterOutput, ImageFit, PolicyAdapter, TokenGrid, ViewGrid
-
-from afp import metrics  # noqa: E402  (light: numpy + torch; POT is imported inside emd)
 
 __version__ = "0.1.0"
 

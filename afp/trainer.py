@@ -23,8 +23,15 @@ import torch
 from torch.utils.data import DataLoader
 
 from afp.atomic import atomic_write_text, storage_errors
-from afp.checkpoint import (CheckpointError, fingerprint, has_checkpoints, latest_checkpoint, load_checkpoint,
-                            remove_stale, save_checkpoint)
+from afp.checkpoint import (
+    CheckpointError,
+    fingerprint,
+    has_checkpoints,
+    latest_checkpoint,
+    load_checkpoint,
+    remove_stale,
+    save_checkpoint,
+)
 from afp.config import RESUMABLE_CHANGES, FinetuneConfig
 from afp.curves import plot_curves, read_jsonl
 from afp.data import MaskedLeRobotDataset, StepBatches, load_metadata
@@ -33,7 +40,7 @@ from afp.grounding import afp_loss, pool_mask_to_grid
 from afp.mask_store import mask_feature_key
 from afp.pcgrad import afp_backward
 from afp.plugins import get_adapter
-from afp.protocol import check_attention
+from afp.protocol import adapter_info, check_attention
 
 
 class TrainingError(UserError, RuntimeError):
@@ -139,8 +146,12 @@ def finetune(
     adapter = get_adapter(cfg.adapter)
     meta = load_metadata(cfg.dataset)
     # Policy options reach both paths: a pretrained load needs them too (e.g. where a policy's code lives).
-    policy = (adapter.load_policy(cfg.pretrained, meta, **dict(cfg.policy)) if cfg.pretrained
-              else adapter.build_policy(meta, cfg.policy))
+    options = dict(cfg.policy)
+    if adapter_info(adapter).checkpoint_format == "lerobot":
+        # LeRobot configs carry the device, and their processors move batches there: it must be the run's.
+        options.setdefault("device", cfg.device)
+    policy = (adapter.load_policy(cfg.pretrained, meta, **options) if cfg.pretrained
+              else adapter.build_policy(meta, options))
     policy.to(device)
     policy.train()
     named = adapter.trainable_parameters(policy)
@@ -202,7 +213,14 @@ def finetune(
                         config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
                         keep=cfg.keep_checkpoints)
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     bar = Progress(TextColumn("[bold]finetune {task.fields[adapter]}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("{task.fields[stats]}"), TimeElapsedColumn(), TimeRemainingColumn(),

@@ -22,7 +22,8 @@ BUILTIN_ADAPTERS: list[dict[str, Any]] = [
                     "latent frame's tokens at MoTLayer._mixed_attention (tiny offline build: policy.tiny=true)"},
     {"name": "motus", "factory": "afp_adapters.motus.adapter:MotusAdapter", "extra": "motus",
      "description": "Motus MoT (video | action | understanding experts, flash attention): probe of action rows "
-                    "over the first latent frame, cameras packed as sub-rectangles (tiny offline build)"},
+                    "over the first latent frame, cameras packed as sub-rectangles (policy.motus_root for real Motus, "
+                    "policy.tiny=true for the tiny build)"},
     {"name": "smolvla", "factory": "afp_adapters.smolvla.adapter:SmolVLAAdapter", "extra": "lerobot",
      "description": "LeRobot SmolVLA: action-expert attention over each camera's 8x8 image tokens (tiny offline build: policy.tiny=true)"},
     {"name": "pi05", "factory": "afp_adapters.pi05.adapter:PI05Adapter", "extra": "lerobot",

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 
-
 def _steps_per_s(env, task, steps: int, seed: int, render=None, setting: str = "ood") -> tuple[float, float]:
     """(steps per wall-clock second, steps per CPU second of this process).
 

@@ -33,7 +33,7 @@ TINY: dict[str, dict] = {
     "pi05": {"tiny": True},
     "fastwam": {"tiny": True},
     "openvla": {},
-    "motus": {},
+    "motus": {"tiny": True},
 }
 
 

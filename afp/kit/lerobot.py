@@ -29,7 +29,6 @@ from afp.kit.base import AdapterBase
 from afp.kit.state import PolicyStates, unwrap_policy
 
 
-
 def policy_features(dataset_features: Mapping[str, dict]) -> dict[str, Any]:
     """LeRobot policy features of a dataset, leaving afp mask features out of the policy's inputs."""
     require_package("lerobot", "lerobot")

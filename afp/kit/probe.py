@@ -28,14 +28,13 @@ Conventions (those of ``torch.nn.functional.scaled_dot_product_attention``):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import torch
 
 __all__ = [
     "ProbeResult",
-    "LayerProbes",
     "probe_attention",
     "probe_attention_rows",
     "causal_row_mask",
@@ -289,38 +288,6 @@ def check_capture_has_grad(attention: torch.Tensor, what: str) -> None:
             "(gradient_checkpointing_kwargs={'use_reentrant': False}); otherwise check that the attention "
             "layers have trainable parameters."
         )
-
-
-@dataclass
-class LayerProbes:
-    """Per-layer probe results collected during one forward pass, in call order.
-
-    ``stacked()`` gives ``[n_layers, B, N]`` and ``mean()`` the layer average a-bar ``[B, N]``.
-    """
-
-    layers: list[torch.Tensor] = field(default_factory=list)
-    layer_ids: list[int] = field(default_factory=list)
-
-    def add(self, attention: torch.Tensor, layer_id: int | None = None) -> None:
-        if in_backward():
-            return
-        self.layers.append(attention)
-        self.layer_ids.append(len(self.layer_ids) if layer_id is None else int(layer_id))
-
-    def clear(self) -> None:
-        self.layers.clear()
-        self.layer_ids.clear()
-
-    def __len__(self) -> int:
-        return len(self.layers)
-
-    def stacked(self) -> torch.Tensor:
-        if not self.layers:
-            raise RuntimeError("no attention was recorded: the probed layers did not run during this forward pass")
-        return torch.stack(self.layers)
-
-    def mean(self) -> torch.Tensor:
-        return self.stacked().mean(dim=0)
 
 
 def _select_rows_and_mask(

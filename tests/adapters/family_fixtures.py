@@ -11,9 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from toy_fixtures import one_thread, raw_batch_for, toy_dataset_for, toy_meta_for  # noqa: F401 (fixture)
-
 
 SEED = 5
 

@@ -11,8 +11,7 @@ import functools
 import pytest
 import torch
 from transformers.models.gemma import modeling_gemma
-
-from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import image_columns, masks_of, one_thread, raw_batch, reference_probs, toy_meta  # noqa: F401 (fixture)
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp_adapters.pi05.adapter import PI05Adapter

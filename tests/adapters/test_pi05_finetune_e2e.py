@@ -6,9 +6,8 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from vla_fixtures import one_thread  # noqa: F401 (fixture)
 from vla_e2e import assert_pcgrad_run_learned, lerobot_action, run_finetune
+from vla_fixtures import one_thread  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -6,8 +6,7 @@ import functools
 
 import pytest
 import torch
-
-from vla_fixtures import CAMERAS, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import CAMERAS, one_thread, toy_meta  # noqa: F401 (fixture)
 
 from afp.grounding import pool_mask_to_grid
 from afp_adapters.pi05.adapter import PI05Adapter

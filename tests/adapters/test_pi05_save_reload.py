@@ -11,8 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from transformers.models.gemma import modeling_gemma
-
-from vla_fixtures import toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
 
 from afp_adapters.pi05.adapter import PI05Adapter
 from afp_adapters.pi05.tiny import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05

@@ -9,7 +9,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from afp.kit.probe import LayerProbes, causal_row_mask, probe_attention, probe_attention_rows
+from afp.kit import AttentionRecord, TokenGrid, ViewGrid
+from afp.kit.probe import causal_row_mask, probe_attention, probe_attention_rows
 
 
 def eager_probs(q, k, mask=None):
@@ -131,21 +132,25 @@ def test_bad_inputs_name_what_was_expected():
         probe_attention(q, k, [1], [1], mask=torch.ones(23, 23, dtype=torch.long))
 
 
-def test_layer_probes_stack_and_mean():
-    rec = LayerProbes()
+def _grid(n: int) -> TokenGrid:
+    return TokenGrid((ViewGrid("cam", 0, 1, n),))
+
+
+def test_record_stack_and_mean():
+    rec = AttentionRecord(_grid(3))
     rec.add(torch.ones(2, 3))
     rec.add(3 * torch.ones(2, 3))
-    assert rec.stacked().shape == (2, 2, 3)
-    assert torch.all(rec.mean() == 2)
+    assert rec.layer_attention.shape == (2, 2, 3)
+    assert torch.all(rec.attention == 2)
     with pytest.raises(RuntimeError, match="no attention was recorded"):
-        LayerProbes().mean()
+        AttentionRecord(_grid(3)).attention
 
 
-def test_layer_probes_ignore_checkpoint_recompute():
+def test_record_ignores_checkpoint_recompute():
     """A checkpointed layer runs its forward again during backward: only the forward call is recorded."""
     from torch.utils.checkpoint import checkpoint
 
-    rec = LayerProbes()
+    rec = AttentionRecord(_grid(2))
     lin = torch.nn.Linear(4, 4)
 
     def layer(x):
@@ -212,7 +217,7 @@ def test_probe_inside_a_checkpoint_that_recomputes_without_it():
     from afp.kit.probe import check_capture_has_grad, outside_checkpoint
 
     lin = torch.nn.Linear(4, 4)
-    rec = LayerProbes()
+    rec = AttentionRecord(_grid(2))
     state = {"hooked": True}
 
     def layer(x):
@@ -225,7 +230,7 @@ def test_probe_inside_a_checkpoint_that_recomputes_without_it():
     x = torch.randn(5, 4, requires_grad=True)
     out = checkpoint(layer, x, use_reentrant=False)
     state["hooked"] = False  # the capture context has exited before backward
-    (out + rec.mean().sum()).backward()
+    (out + rec.attention.sum()).backward()
     assert lin.weight.grad is not None and len(rec) == 1
     with pytest.raises(RuntimeError, match="use_reentrant"):
         check_capture_has_grad(torch.ones(2, 3), "test")  # grad mode on, but no graph

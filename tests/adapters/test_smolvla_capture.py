@@ -10,8 +10,7 @@ import functools
 
 import pytest
 import torch
-
-from vla_fixtures import image_columns, masks_of, raw_batch, reference_probs, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import image_columns, masks_of, one_thread, raw_batch, reference_probs, toy_meta  # noqa: F401 (fixture)
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp_adapters.smolvla.adapter import SmolVLAAdapter

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-
-from vla_fixtures import ONE_THREAD_ENV, toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import ONE_THREAD_ENV, one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
 
 from afp_adapters.smolvla.adapter import SmolVLAAdapter
 

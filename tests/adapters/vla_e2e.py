@@ -7,9 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from typer.testing import CliRunner
-
 from vla_fixtures import toy_dataset
-
 
 # The tiny random-init policies' AFP gradient is ~1e-3 of the action gradient (measured: |g_act| ~ 10,
 # |g_afp| ~ 0.003-0.03), so lambda is set to balance the two for an overfit run that shows both falling.

@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-
 from toy_fixtures import one_thread, raw_batch_for, toy_dataset_for, toy_meta_for  # noqa: F401 (fixture)
 
 CAMERAS = ("observation.images.top", "observation.images.wrist")

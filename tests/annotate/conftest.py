@@ -59,7 +59,13 @@ def tiny_sam2_video(tmp_path_factory: pytest.TempPathFactory) -> Path:
     hidden size to be a multiple of the memory width larger than it, hence 128.
     """
     import torch
-    from transformers import Sam2ImageProcessor, Sam2VideoConfig, Sam2VideoModel, Sam2VideoProcessor, Sam2VideoVideoProcessor
+    from transformers import (
+        Sam2ImageProcessor,
+        Sam2VideoConfig,
+        Sam2VideoModel,
+        Sam2VideoProcessor,
+        Sam2VideoVideoProcessor,
+    )
     from transformers.models.sam2_video.configuration_sam2_video import Sam2VideoMaskDecoderConfig
 
     torch.manual_seed(0)

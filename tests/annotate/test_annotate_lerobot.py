@@ -7,9 +7,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from annotate_helpers import iou
-from annotate_helpers import Client
-from annotate_helpers import make_lerobot_dataset
+from annotate_helpers import Client, iou, make_lerobot_dataset
 
 from afp.annotate.synthetic import make_episode, prompt_points
 from afp.mask_store import MaskStore

@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 from annotate_helpers import iou
 
-from afp.annotate.propagate import (FlowPropagator, KeyFrame, PropagationError, Sam2VideoPropagator,
-                                    make_propagator, propagator_names, register_propagator)
+from afp.annotate.propagate import (
+    FlowPropagator,
+    KeyFrame,
+    PropagationError,
+    Sam2VideoPropagator,
+    make_propagator,
+    propagator_names,
+    register_propagator,
+)
 from afp.annotate.segment import GrabCutSegmenter, RandomWalkerSegmenter
 from afp.annotate.synthetic import make_episode, prompt_points
 

@@ -8,8 +8,14 @@ import numpy as np
 import pytest
 from annotate_helpers import iou
 
-from afp.annotate.segment import (GrabCutSegmenter, RandomWalkerSegmenter, Sam2Segmenter, SegmenterError,
-                                  make_segmenter, seed_labels)
+from afp.annotate.segment import (
+    GrabCutSegmenter,
+    RandomWalkerSegmenter,
+    Sam2Segmenter,
+    SegmenterError,
+    make_segmenter,
+    seed_labels,
+)
 from afp.annotate.synthetic import prompt_points
 
 

@@ -9,8 +9,14 @@ import sys
 
 import pytest
 
-from afp.atomic import (DiskFullError, UnwritableError, atomic_write_bytes, atomic_write_with, remove_stale_temps,
-                        storage_errors)
+from afp.atomic import (
+    DiskFullError,
+    UnwritableError,
+    atomic_write_bytes,
+    atomic_write_with,
+    remove_stale_temps,
+    storage_errors,
+)
 from afp.errors import UserError
 
 

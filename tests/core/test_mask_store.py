@@ -1,6 +1,13 @@
+import errno
+import pickle
+import random
+
 import pytest
 import torch
+from safetensors.torch import save_file
 
+from afp.atomic import DiskFullError, storage_errors
+from afp.errors import UserError
 from afp.mask_store import MaskStore, MaskStoreError, camera_short_name, mask_feature_key
 
 
@@ -51,14 +58,6 @@ def test_corrupt_and_missing(tmp_path):
 
 
 # -- per-frame reads, bounded open files, crash-safe writes --------------------------------------------------
-import errno
-import pickle
-import random
-
-from safetensors.torch import save_file
-
-from afp.atomic import DiskFullError, storage_errors
-from afp.errors import UserError
 
 
 def _store_with(tmp_path, n_episodes=5, frames=7):

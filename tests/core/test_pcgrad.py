@@ -73,7 +73,7 @@ def test_non_finite_losses_are_refused(bad):
 def test_projected_afp_gradient_never_opposes_action_gradient(seed, lam):
     g = torch.Generator().manual_seed(seed)
     a, b = torch.nn.Parameter(torch.randn(4, generator=g)), torch.nn.Parameter(torch.randn(3, generator=g))
-    ta, tb = torch.randn(4, generator=g), torch.randn(3, generator=g)
+    ta, _ = torch.randn(4, generator=g), torch.randn(3, generator=g)  # the second draw keeps the seeded stream
     act = ((a - ta) ** 2).sum() + (b ** 2).sum()
     aux = ((a + ta) ** 2).sum() * torch.rand(1, generator=g).item()
     g_act = torch.cat(torch.autograd.grad(act, [a, b], retain_graph=True))
