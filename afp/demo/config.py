@@ -47,7 +47,7 @@ class MaskerPlan(_Strict):
 
 
 class PolicyPlan(_Strict):
-    """The one small policy (the ACT plugin) and the fine-tuning budget both runs share."""
+    """The one small policy (the ACT adapter) and the fine-tuning budget both runs share."""
 
     adapter: str = "act"
     steps: int = Field(700, ge=1)

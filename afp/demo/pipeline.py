@@ -6,7 +6,7 @@
 2. The mask predictor is trained briefly on the labelled set only and predicts the masks of the
    fine-tuning set, which it never saw; its quality there is scored against the ground truth. The AFP
    run trains on these predicted masks (``masks="gt"`` uses the ground truth instead, to compare).
-3. The same small policy (the ACT plugin) is fine-tuned twice, same seed, same data order, same budget:
+3. The same small policy (the ACT adapter) is fine-tuned twice, same seed, same data order, same budget:
    direct (``afp.mode=off``, L_AFP only measured) and AFP + one-sided PCGrad.
 4. Grounding diagnosis (Soft-IoU, EMD against ground-truth masks) on the held-out ID and OOD frames, and
    closed-loop rollouts of both saved policies in ID and OOD scenes (the same scene seeds for both).

@@ -106,7 +106,7 @@ def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         {"item": "masker labelled set", "value": f"{col['masker']['episodes']} ID episodes, seeds from {c['data']['masker_seed']}"},
         {"item": "held-out diagnosis sets", "value": f"{col['heldout_id']['episodes']} ID + {col['heldout_ood']['episodes']} OOD episodes, same seeds from {c['data']['diag_seed']} (same layouts; OOD adds 3-5 distractors)"},
         {"item": "masks the AFP run trains on", "value": "predicted by the masker" if c["masks"] == "predicted" else "ground truth (--masks gt)"},
-        {"item": "policy", "value": f"{c['policy']['adapter']} (ACT plugin), overrides {c['policy']['overrides'] or 'none'}"},
+        {"item": "policy", "value": f"{c['policy']['adapter']} (ACT adapter), overrides {c['policy']['overrides'] or 'none'}"},
         {"item": "fine-tuning budget (both runs)", "value": f"{c['policy']['steps']} steps, batch {c['policy']['batch_size']}, lr {c['policy']['lr']}, seed {c['policy']['seed']}"},
         {"item": "AFP run", "value": f"lambda {c['policy']['lam']}, mode {c['policy']['mode']}"},
         {"item": "rollouts", "value": f"{c['eval']['episodes']} per policy and setting, scene seeds {c['eval']['seed']}.. (identical for both policies), horizon {c['eval']['horizon'] or 'task default'}"},
