@@ -291,6 +291,20 @@ def adapter_info(adapter: Any, policy: nn.Module | None = None) -> AdapterInfo:
         fields.setdefault(key, "not described (protocol v1 adapter)")
     fields.setdefault("checkpoint_format", "unknown")
     fields["extra"] = {**{k: v for k, v in d.items() if k not in known}, **dict(fields.get("extra") or {})}
+    from pydantic import ValidationError
+
+    for _ in range(len(known)):
+        try:
+            return AdapterInfo(**fields)
+        except ValidationError as e:
+            # A v1 dict may use a known name with another meaning (``tiny`` as a hint string): keep it in extra.
+            bad = {str(err["loc"][0]) for err in e.errors() if err["loc"]} - {"name", "extra"}
+            if not bad:
+                raise
+            for key in bad:
+                fields["extra"][key] = fields.pop(key)
+            for key in ("attention", "query_rows", "layers", "policy_class", "checkpoint_format"):
+                fields.setdefault(key, "not described (protocol v1 adapter)")
     return AdapterInfo(**fields)
 
 

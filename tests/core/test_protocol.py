@@ -50,3 +50,19 @@ def test_check_attention_names_the_grid():
     check_attention(torch.ones(3, 4), g)
     with pytest.raises(ValueError, match="top: 2x2"):
         check_attention(torch.ones(3, 5), g)
+
+
+def test_adapter_info_accepts_protocol_v1_dicts_and_keeps_odd_fields_in_extra():
+    from afp.protocol import AdapterInfo, adapter_info
+
+    class V1:
+        name = "old"
+
+        def describe(self, policy=None):
+            return {"policy": "pkg.Policy", "tiny": "build with tiny=true", "tokens_per_camera": 256, "layers": [0, 1]}
+
+    info = adapter_info(V1())
+    assert isinstance(info, AdapterInfo) and info.protocol_version == 1 and info.policy_class == "pkg.Policy"
+    assert info.extra == {"policy": "pkg.Policy", "tiny": "build with tiny=true", "tokens_per_camera": 256,
+                          "layers": [0, 1]}
+    assert info.tiny is None and info.checkpoint_format == "unknown"
