@@ -77,6 +77,8 @@ class FinetuneConfig(_Strict):
     batch_size: int = Field(8, gt=0)
     seed: int = 0
     device: str = "cpu"
+    amp: Literal["off", "bf16"] = Field(
+        "off", description="bf16: the policy's forward runs under torch.autocast(bfloat16); losses and PCGrad stay float32")
     num_workers: int = Field(0, ge=0)
     log_every: int = Field(10, gt=0)
     save_every: int = Field(500, gt=0)

@@ -330,7 +330,8 @@ def _train_step(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], came
     masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
     batch = adapter.preprocess(policy, raw)
     active = cfg.afp.active
-    out = adapter.forward(policy, batch, capture=cfg.afp.measured)
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
+        out = adapter.forward(policy, batch, capture=cfg.afp.measured)
     stats: dict[str, float] = {"action_loss": float(out.action_loss.detach())}
     if not math.isfinite(stats["action_loss"]):
         raise TrainingError(f"step {step}: action loss is {stats['action_loss']}; stopping (last checkpoint kept)")

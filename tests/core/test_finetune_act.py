@@ -148,3 +148,17 @@ def test_monitoring_measures_afp_loss_without_changing_the_direct_run(toy_datase
     a = load_file(str(plain / "checkpoints" / "step_00000004" / "trainable.safetensors"))
     b = load_file(str(watched / "checkpoints" / "step_00000004" / "trainable.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_bf16_autocast_runs_and_changes_the_arithmetic(toy_dataset, tmp_path):
+    """``amp=bf16`` runs the forward under bfloat16 autocast: the run trains (finite losses) and its weights
+    differ from the float32 run with the same seed (so autocast was really on)."""
+    fp32, bf16 = tmp_path / "fp32", tmp_path / "bf16"
+    finetune(_cfg(toy_dataset, fp32, 3), progress=False)
+    finetune(_cfg(toy_dataset, bf16, 3, "amp=bf16"), progress=False)
+    rows = _rows(bf16)
+    assert rows and all(torch.isfinite(torch.tensor(r["action_loss"])) for r in rows)
+    a = load_file(str(fp32 / "checkpoints" / "step_00000003" / "trainable.safetensors"))
+    b = load_file(str(bf16 / "checkpoints" / "step_00000003" / "trainable.safetensors"))
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)
+    assert all(v.dtype == torch.float32 for v in b.values())  # parameters stay float32; only the forward is bf16
