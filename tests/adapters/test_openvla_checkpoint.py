@@ -261,15 +261,12 @@ def test_finetune_without_a_checkpoint_stops_and_names_the_fix(tmp_path):
     from typer.testing import CliRunner
 
     from afp.cli.main import app
-    from afp.kit import UserError
-
     res = CliRunner().invoke(app, ["finetune", "--adapter", "openvla", "--dataset", str(toy_dataset()),
                                    "--output-dir", str(tmp_path / "run"), "--steps", "1", "--no-progress"])
-    assert res.exit_code != 0
-    message = str(res.exception) if res.exception is not None and not isinstance(res.exception, SystemExit) else res.output
-    assert "--pretrained" in message and "policy.tiny=true" in message, message
-    if res.exception is not None and not isinstance(res.exception, SystemExit):
-        assert isinstance(res.exception, UserError)
+    assert res.exit_code == 2, (res.output, res.exception)
+    lines = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+    assert len(lines) == 1 and "--pretrained" in lines[0] and "policy.tiny=true" in lines[0], res.stderr
+    assert "Traceback" not in res.stderr
 
 
 def test_finetune_cli_with_merge_lora_writes_the_original_layout(layout, tmp_path):
