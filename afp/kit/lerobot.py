@@ -200,7 +200,7 @@ class LeRobotPolicyIO:
         """
         require_package("lerobot", "lerobot")
         from lerobot.configs.policies import PreTrainedConfig
-        from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+        from lerobot.policies.factory import get_policy_class
 
         cfg = PreTrainedConfig.from_pretrained(path, revision=revision)
         for k, v in dict(config_overrides or {}).items():
@@ -212,32 +212,7 @@ class LeRobotPolicyIO:
         policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg, revision=revision, **kwargs)
         if verify:
             verify_checkpoint_tensors(policy, path, key_map=key_map(policy) if key_map else None, revision=revision)
-        stats = None
-        if dataset_meta is not None:
-            stats = renamed(dataset_meta.stats, rename_map)
-        saved = saved_processor_steps(path, revision)
-        if saved is not None:
-            pre_over: dict[str, Any] = {
-                "device_processor": {"device": str(cfg.device)},
-                "normalizer_processor": {"features": {**cfg.input_features, **cfg.output_features},
-                                         "norm_map": cfg.normalization_mapping},
-                "rename_observations_processor": {"rename_map": dict(rename_map or {})},
-            }
-            post_over: dict[str, Any] = {
-                "unnormalizer_processor": {"features": dict(cfg.output_features), "norm_map": cfg.normalization_mapping},
-            }
-            if stats is not None and not resume:
-                pre_over["normalizer_processor"]["stats"] = stats
-                post_over["unnormalizer_processor"]["stats"] = stats
-            pre, post = make_pre_post_processors(
-                cfg, pretrained_path=path, pretrained_revision=revision,
-                preprocessor_overrides={k: v for k, v in pre_over.items() if k in saved[0]},
-                postprocessor_overrides={k: v for k, v in post_over.items() if k in saved[1]},
-            )
-        else:
-            pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
-            if rename_map:
-                step_of(pre, "rename_observations_processor").rename_map = dict(rename_map)
+        pre, post = finetune_processors(cfg, path, dataset_meta, resume=resume, rename_map=rename_map, revision=revision)
         self._processors.set(policy, (pre, post))
         return policy
 
@@ -269,6 +244,51 @@ class LeRobotPolicyIO:
         pre, post = self.processors(policy)
         pre.save_pretrained(path)
         post.save_pretrained(path)
+
+
+def finetune_processors(
+    cfg: Any,
+    path: str,
+    dataset_meta: Any | None,
+    *,
+    resume: bool = False,
+    rename_map: Mapping[str, str] | None = None,
+    revision: str | None = None,
+) -> tuple[Any, Any]:
+    """A base checkpoint's processors for fine-tuning on ``dataset_meta``, with ``lerobot-train``'s overrides.
+
+    The saved pipeline is kept, but its ``device_processor`` gets ``cfg.device``, the ``normalizer_processor``
+    and ``unnormalizer_processor`` the dataset's statistics (not on ``resume``) and features, and the
+    ``rename_observations_processor`` the rename map. A checkpoint without saved processors gets fresh ones
+    from ``cfg`` and the dataset statistics. Any adapter whose loading is its own (e.g. FastWAM) calls this.
+    """
+    require_package("lerobot", "lerobot")
+    from lerobot.policies.factory import make_pre_post_processors
+
+    stats = renamed(dataset_meta.stats, rename_map) if dataset_meta is not None else None
+    saved = saved_processor_steps(path, revision)
+    if saved is None:
+        pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+        if rename_map:
+            step_of(pre, "rename_observations_processor").rename_map = dict(rename_map)
+        return pre, post
+    pre_over: dict[str, Any] = {
+        "device_processor": {"device": str(cfg.device)},
+        "normalizer_processor": {"features": {**cfg.input_features, **cfg.output_features},
+                                 "norm_map": cfg.normalization_mapping},
+        "rename_observations_processor": {"rename_map": dict(rename_map or {})},
+    }
+    post_over: dict[str, Any] = {
+        "unnormalizer_processor": {"features": dict(cfg.output_features), "norm_map": cfg.normalization_mapping},
+    }
+    if stats is not None and not resume:
+        pre_over["normalizer_processor"]["stats"] = stats
+        post_over["unnormalizer_processor"]["stats"] = stats
+    return make_pre_post_processors(
+        cfg, pretrained_path=path, pretrained_revision=revision,
+        preprocessor_overrides={k: v for k, v in pre_over.items() if k in saved[0]},
+        postprocessor_overrides={k: v for k, v in post_over.items() if k in saved[1]},
+    )
 
 
 PROCESSOR_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")

@@ -42,7 +42,7 @@ from afp.kit import (
     require_package,
     unwrap_policy,
 )
-from afp.kit.lerobot import is_mask_key, make_config
+from afp.kit.lerobot import finetune_processors, is_mask_key, make_config
 from afp_adapters.fastwam.capture import mixed_attention
 
 TINY_MARKER = "afp_fastwam_tiny.json"
@@ -113,6 +113,7 @@ class FastWAMAdapter(AdapterBase):
         ``kwargs`` are the run's policy options; ``tiny`` is read from the folder, not from them.
         """
         require_package("lerobot", "lerobot")
+        resume = bool(kwargs.pop("resume", False))
         kwargs = {k: v for k, v in kwargs.items() if k != "tiny"}
         p = Path(path)
         tiny = (p / TINY_MARKER).is_file()
@@ -137,10 +138,9 @@ class FastWAMAdapter(AdapterBase):
             if dataset_meta is not None:
                 cfg.set_dataset_feature_metadata({k: v for k, v in dataset_meta.features.items() if not is_mask_key(k)})
             policy = FastWAMPolicy.from_pretrained(path, config=cfg)
-        try:
-            self._make_processors(policy, None, pretrained_path=str(p), tiny=tiny)
-        except (FileNotFoundError, OSError, ValueError):
-            self._make_processors(policy, getattr(dataset_meta, "stats", None), tiny=tiny)
+        # As lerobot-train does: the base's pipeline with the dataset's statistics and the run's device.
+        pre, post = finetune_processors(policy.config, str(p), dataset_meta, resume=resume)
+        self.states.set(policy, FastWAMState(pre, post, tiny))
         return policy
 
     # -- structure ------------------------------------------------------------------------------

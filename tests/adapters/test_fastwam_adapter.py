@@ -160,3 +160,32 @@ def test_describe_says_tiny_and_which_loader(adapter, policy):
     assert info.trained_layers == list(range(len(policy.model.mot.layers)))
     bare = adapter.describe()
     assert bare.loader == LOADER and not bare.loader_needs_afp and bare.tiny is None
+
+
+def test_a_base_with_other_statistics_is_loaded_with_the_datasets(adapter, tmp_path):
+    """As lerobot-train does: the base's normaliser/unnormaliser get the fine-tuning dataset's statistics,
+    except on resume, where the run's own saved statistics stay."""
+    import copy
+
+    import numpy as np
+
+    from afp.kit.lerobot import step_of
+
+    shifted = copy.copy(toy_meta())
+    shifted.stats = copy.deepcopy(shifted.stats)
+    shifted.stats["action"]["mean"] = np.asarray(shifted.stats["action"]["mean"]) + 3.0
+    shifted.stats["action"]["std"] = np.asarray(shifted.stats["action"]["std"]) * 5.0
+    base = tmp_path / "base"
+    adapter.save_policy(adapter.build_policy(shifted, {"tiny": True}), str(base))
+
+    def action_mean(policy, which: str, name: str) -> torch.Tensor:
+        pipeline = getattr(adapter.states.get(policy), which)
+        return step_of(pipeline, name)._tensor_stats["action"]["mean"].cpu().reshape(-1)  # noqa: SLF001
+
+    want = torch.as_tensor(np.asarray(toy_meta().stats["action"]["mean"]), dtype=torch.float32).reshape(-1)
+    old = torch.as_tensor(np.asarray(shifted.stats["action"]["mean"]), dtype=torch.float32).reshape(-1)
+    loaded = adapter.load_policy(str(base), toy_meta())
+    assert torch.allclose(action_mean(loaded, "preprocessor", "normalizer_processor"), want)
+    assert torch.allclose(action_mean(loaded, "postprocessor", "unnormalizer_processor"), want)
+    resumed = adapter.load_policy(str(base), toy_meta(), resume=True)
+    assert torch.allclose(action_mean(resumed, "preprocessor", "normalizer_processor"), old)
