@@ -136,23 +136,46 @@ def pcgrad_coefficients(gram: Gram, lam: float, mode: Mode = "pcgrad") -> tuple[
     return 1.0, float(lam)
 
 
-def combine(params: Sequence[torch.Tensor], g_act: Grads, g_afp: Grads, c_act: float, c_afp: float) -> None:
+def combine(params: Sequence[torch.Tensor], g_act: Grads, g_afp: Grads, c_act: float, c_afp: float,
+            *, consume: bool = False, chunk_bytes: int = 256 << 20) -> None:
     """Accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` like ``backward()`` does.
 
     Each sum is computed out of place into new, non-aliased storage (so it is safe to adopt as ``p.grad``
     and to modify later); parameters with neither gradient keep their ``p.grad`` (``None`` stays ``None``).
+    Blocks go in chunks of about ``chunk_bytes`` (fused ``_foreach`` kernels per chunk); with ``consume`` the
+    entries of ``g_act``/``g_afp`` are set to ``None`` chunk by chunk, so the peak is the two gradients plus
+    one chunk rather than three full gradients.
     """
-    both = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is not None]
-    only_act = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is None]
-    only_afp = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is None and f is not None]
+    chunk: list[int] = []
+    size = 0
+    for i, (a, f) in enumerate(zip(g_act, g_afp)):
+        if a is None and f is None:
+            continue
+        chunk.append(i)
+        size += (a if a is not None else f).numel() * (a if a is not None else f).element_size()  # type: ignore[union-attr]
+        if size >= chunk_bytes:
+            _combine_chunk(params, g_act, g_afp, c_act, c_afp, chunk, consume)
+            chunk, size = [], 0
+    if chunk:
+        _combine_chunk(params, g_act, g_afp, c_act, c_afp, chunk, consume)
+
+
+def _combine_chunk(params: Sequence[torch.Tensor], g_act: Grads, g_afp: Grads, c_act: float, c_afp: float,
+                   idx: list[int], consume: bool) -> None:
+    both = [i for i in idx if g_act[i] is not None and g_afp[i] is not None]
+    only_act = [i for i in idx if g_act[i] is not None and g_afp[i] is None]
+    only_afp = [i for i in idx if g_act[i] is None and g_afp[i] is not None]
     out: dict[int, torch.Tensor] = {}
     if both:
         sums = torch._foreach_mul([g_act[i] for i in both], c_act)  # type: ignore[misc]
         torch._foreach_add_(sums, [g_afp[i] for i in both], alpha=c_afp)  # type: ignore[misc]
         out.update(zip(both, sums))
-    for idx, grads, c in ((only_act, g_act, c_act), (only_afp, g_afp, c_afp)):
-        if idx:
-            out.update(zip(idx, torch._foreach_mul([grads[i] for i in idx], c)))  # type: ignore[misc]
+    for sel, grads, c in ((only_act, g_act, c_act), (only_afp, g_afp, c_afp)):
+        if sel:
+            out.update(zip(sel, torch._foreach_mul([grads[i] for i in sel], c)))  # type: ignore[misc]
+    if consume:
+        for i in idx:
+            g_act[i] = g_afp[i] = None
     existing, adds = [], []
     for i, g in out.items():
         p = params[i]
@@ -225,7 +248,7 @@ def afp_backward(
         raise FloatingPointError(f"the gradients are not finite (|g_act|^2={gram.act_act}, |g_afp|^2={gram.afp_afp}); "
                                  "refusing to apply them")
     c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
-    combine(ps, g_act, g_afp, c_act, c_afp)
+    combine(ps, g_act, g_afp, c_act, c_afp, consume=True)
     denom = math.sqrt(gram.act_act * gram.afp_afp)
     cosine = gram.act_afp / denom if denom > 0 else 0.0
     return PCGradStats(cosine, mode == "pcgrad" and is_conflict(gram), math.sqrt(gram.act_act),

@@ -277,3 +277,20 @@ def test_building_blocks_compose_to_one_weighted_backward():
         assert (x is None) == (y is None)
         if x is not None:
             assert torch.allclose(x, y, atol=1e-5)
+
+
+def test_combine_in_small_chunks_gives_the_same_gradient_and_consumes_the_inputs():
+    from afp.pcgrad import combine, take_grads
+
+    torch.manual_seed(0)
+    ps = [torch.nn.Parameter(torch.randn(n)) for n in (3, 5, 2, 7)]
+    act = sum((p ** 2).sum() for p in ps[:3])
+    aux = sum((p * 3).sum() for p in ps[1:])
+    ga, gf = take_grads(act, ps, True), take_grads(aux, ps, True)
+    whole = [torch.zeros(p.shape) for p in ps]
+    for w, a, f in zip(whole, ga, gf):
+        w += (0 if a is None else 0.5 * a) + (0 if f is None else 2.0 * f)
+    combine(ps, ga, gf, 0.5, 2.0, consume=True, chunk_bytes=12)  # about one block per chunk
+    assert all(g is None for g in ga + gf)
+    for p, w in zip(ps, whole):
+        assert torch.allclose(p.grad, w)
