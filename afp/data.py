@@ -13,13 +13,13 @@ from typing import Any, Sequence
 import torch
 from torch.utils.data import Dataset, default_collate
 
+from afp.constants import MASK_STORE_DIRNAME, camera_short_name, mask_feature_key
+from afp.errors import UserError
 from afp.extras import require_package
-from afp.mask_store import MaskStore, MaskStoreError, camera_short_name, mask_feature_key
-
-DEFAULT_STORE_DIRNAME = "afp_masks"
+from afp.mask_store import MaskStore, MaskStoreError
 
 
-class DatasetError(RuntimeError):
+class DatasetError(UserError, RuntimeError):
     """The dataset (or its masks) cannot be used as asked; the message says why."""
 
 
@@ -58,8 +58,8 @@ def resolve_mask_source(dataset: str, masks: str | None, cameras: Sequence[str],
         return None
     if masks in (None, "auto"):
         root = Path(dataset)
-        if (root / DEFAULT_STORE_DIRNAME / "index.json").exists():
-            masks = str(root / DEFAULT_STORE_DIRNAME)
+        if (root / MASK_STORE_DIRNAME / "index.json").exists():
+            masks = str(root / MASK_STORE_DIRNAME)
         elif has_features:
             return "feature"
         else:
@@ -106,7 +106,7 @@ class MaskedLeRobotDataset(Dataset):
         self.source = resolve_mask_source(dataset, masks, cameras, self.base.meta.features)
         if self.source is None and require_masks:
             raise DatasetError(
-                f"AFP needs relevance masks but dataset {dataset!r} has neither an '{DEFAULT_STORE_DIRNAME}' store "
+                f"AFP needs relevance masks but dataset {dataset!r} has neither an '{MASK_STORE_DIRNAME}' store "
                 f"nor mask features for cameras {self.cameras}. Give --masks STORE (e.g. from `afp masks predict`), "
                 "or train without AFP (--set afp.mode=off)."
             )
@@ -138,7 +138,7 @@ class MaskedLeRobotDataset(Dataset):
 def batch_indices(step: int, batch_size: int, n: int, seed: int) -> list[int]:
     """Sample indices of training step ``step``: epochs of seeded permutations, read in order."""
     if n <= 0:
-        raise ValueError("dataset is empty")
+        raise DatasetError("the dataset has no frames: collect or choose a dataset with episodes")
     start = step * batch_size
     out: list[int] = []
     epoch, pos = divmod(start, n)

@@ -11,11 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 from transformers.models.gemma import modeling_gemma
+from vla_fixtures import one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
 
-from vla_fixtures import toy_dataset, toy_meta, one_thread  # noqa: F401 (fixture)
-
-from afp_adapters.pi05 import PI05Adapter
-from afp_adapters.tiny.pi05 import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05
+from afp_adapters.pi05.adapter import PI05Adapter
+from afp_adapters.pi05.tiny import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -74,5 +73,5 @@ def test_load_refuses_a_silently_random_initialised_policy(tmp_path: Path) -> No
     sizes = json.loads((out / SIZES_FILE).read_text())
     sizes["vlm_mlp"] = 48  # the checkpoint's MLPs no longer fit the model LeRobot builds
     (out / SIZES_FILE).write_text(json.dumps(sizes))
-    with pytest.raises(RuntimeError, match="were not loaded"):
+    with pytest.raises(RuntimeError, match=r"mlp\.\w+_proj\.weight' has shape \(\d+, \d+\) in the checkpoint"):
         adapter.load_policy(str(out))

@@ -6,11 +6,10 @@ import functools
 
 import pytest
 import torch
-
-from vla_fixtures import CAMERAS, toy_meta, one_thread  # noqa: F401 (fixture)
+from vla_fixtures import CAMERAS, one_thread, toy_meta  # noqa: F401 (fixture)
 
 from afp.grounding import pool_mask_to_grid
-from afp_adapters.smolvla import SmolVLAAdapter
+from afp_adapters.smolvla.adapter import SmolVLAAdapter
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

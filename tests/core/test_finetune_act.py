@@ -116,15 +116,15 @@ def test_cli_errors_are_clear(toy_dataset, tmp_path):
     r = runner.invoke(app, ["finetune", "--adapter", "nope", "--dataset", str(toy_dataset), "-o", str(tmp_path / "x")])
     assert r.exit_code == 2 and "unknown adapter" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(toy_dataset), "--set", "afp.mode=up"])
-    assert r.exit_code == 1 and "afp.mode" in r.output
+    assert r.exit_code == 2 and "afp.mode" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(tmp_path / "missing")])
-    assert r.exit_code == 1 and "not found" in r.output
+    assert r.exit_code == 2 and "not found" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(toy_dataset), "-o", str(tmp_path / "y"),
                             "--resume", *sum([["--set", s] for s in TINY_ACT], [])])
-    assert r.exit_code == 1 and "no checkpoint" in r.output
+    assert r.exit_code == 2 and "no checkpoint" in r.output
     r = runner.invoke(app, ["finetune", "--adapter", "act", "--dataset", str(toy_dataset), "-o", str(tmp_path / "z"),
                             "--masks", str(tmp_path / "nostore"), *sum([["--set", s] for s in TINY_ACT], [])])
-    assert r.exit_code == 1 and "not a mask store" in r.output
+    assert r.exit_code == 2 and "not a mask store" in r.output
 
 
 def test_cli_end_to_end_with_mask_features(toy_dataset, tmp_path):
@@ -148,3 +148,17 @@ def test_monitoring_measures_afp_loss_without_changing_the_direct_run(toy_datase
     a = load_file(str(plain / "checkpoints" / "step_00000004" / "trainable.safetensors"))
     b = load_file(str(watched / "checkpoints" / "step_00000004" / "trainable.safetensors"))
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_bf16_autocast_runs_and_changes_the_arithmetic(toy_dataset, tmp_path):
+    """``amp=bf16`` runs the forward under bfloat16 autocast: the run trains (finite losses) and its weights
+    differ from the float32 run with the same seed (so autocast was really on)."""
+    fp32, bf16 = tmp_path / "fp32", tmp_path / "bf16"
+    finetune(_cfg(toy_dataset, fp32, 3), progress=False)
+    finetune(_cfg(toy_dataset, bf16, 3, "amp=bf16"), progress=False)
+    rows = _rows(bf16)
+    assert rows and all(torch.isfinite(torch.tensor(r["action_loss"])) for r in rows)
+    a = load_file(str(fp32 / "checkpoints" / "step_00000003" / "trainable.safetensors"))
+    b = load_file(str(bf16 / "checkpoints" / "step_00000003" / "trainable.safetensors"))
+    assert a.keys() == b.keys() and any(not torch.equal(a[k], b[k]) for k in a)
+    assert all(v.dtype == torch.float32 for v in b.values())  # parameters stay float32; only the forward is bf16

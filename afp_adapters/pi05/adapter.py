@@ -1,0 +1,190 @@
+"""pi0.5 (lerobot 0.6.1) adapter: AFP on the action (suffix) tokens' attention over every camera's image tokens.
+
+Where the attention is read: see :mod:`afp_adapters.pi05.capture` (the probabilities gemma's eager
+attention returns inside ``compute_layer_complete``, for the last ``chunk_size`` query rows).
+
+Which layers count. Every layer whose action-row attention is trained: the expert's query or key
+projection, or the VLM key projection of that layer, requires grad. pi0.5 fine-tunes fully by default
+(all layers); with ``train_expert_only`` the expert queries are still trained, so all layers still count.
+``PI05Adapter(layers=[...])`` restricts the set.
+
+Token grid. Prefix = each camera's ``(image_resolution / patch_size)^2`` SigLIP tokens (16x16 at 224/14)
+in raster order, then the prompt tokens (state is discretised into the prompt; there is no state token).
+Images are fitted with ``resize_with_pad_torch`` to ``image_resolution``, padding centred.
+
+Loading. lerobot 0.6.1's ``PI05Policy.from_pretrained`` catches load errors, prints a warning and
+returns a randomly initialised model; the kit's load compares the checkpoint's tensors (names after
+pi0.5's own key fixes, shapes, a few values) with the model, for local folders and hub ids alike.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any, Callable, ContextManager, Iterable, Mapping
+
+import torch
+from torch import nn
+
+from afp.kit import (
+    AdapterInfo,
+    AttentionRecord,
+    ImageFit,
+    TokenGrid,
+    ViewGrid,
+    recording,
+    requires_grad_any,
+    unwrap_policy,
+)
+from afp.kit.lerobot import LeRobotAdapter
+from afp_adapters.pi05.capture import (
+    expert_layers_of,
+    paligemma_with_expert,
+    pi05_recorder,
+    vlm_layers,
+)
+
+
+class _Name(str):
+    """A checkpoint tensor name standing in for its tensor, so pi0.5's key fixes can be replayed on names."""
+
+    def clone(self) -> "_Name":
+        return self
+
+
+class PI05Adapter(LeRobotAdapter):
+    """AFP adapter for ``lerobot.policies.pi05.PI05Policy``.
+
+    ``build_policy(meta, {"tiny": True, ...})`` builds an offline tiny pi0.5 (see :mod:`afp_adapters.pi05.tiny`);
+    ``{"tiny": {"depth": 3}}`` changes its sizes; other keys are ``PI05Config`` fields (or ``device``).
+    ``load_policy(<pi0.5 checkpoint>, meta)`` is the real path (``lerobot/pi05_base`` and friends).
+    """
+
+    name = "pi05"
+    policy_type = "pi05"
+
+    def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
+        tiny = overrides.pop("tiny", None)
+        if not tiny:
+            return overrides, contextlib.nullcontext(), None
+        from afp_adapters.pi05.tiny import (
+            tiny_pi05,
+            tiny_pi05_overrides,
+            tiny_spec_from,
+        )
+
+        spec = tiny_spec_from(tiny)
+        return {**tiny_pi05_overrides(spec), **overrides}, tiny_pi05(spec), spec
+
+    def load_context(self, path: str) -> tuple[ContextManager[Any], Any]:
+        from afp_adapters.pi05.tiny import load_tiny_sizes, tiny_pi05
+
+        spec = load_tiny_sizes(path) if Path(path).is_dir() else None
+        return (tiny_pi05(spec) if spec is not None else contextlib.nullcontext()), spec
+
+    def checkpoint_key_map(self, policy: nn.Module) -> Callable[[list[str]], Iterable[tuple[str, str]]]:
+        """pi0.5's loader renames tensors (``_fix_pytorch_state_dict_keys``, then a ``model.`` prefix): replay it."""
+
+        def pairs(names: list[str]) -> list[tuple[str, str]]:
+            fix = getattr(policy, "_fix_pytorch_state_dict_keys", None)
+            fixed = fix({n: _Name(n) for n in names}, policy.config) if fix is not None else {n: n for n in names}
+            return [(str(src), k if k.startswith("model.") else f"model.{k}") for k, src in fixed.items()]
+
+        return pairs
+
+    def save_policy(self, policy: nn.Module, path: str) -> None:
+        super().save_policy(policy, path)
+        spec = self.tiny_state(policy)
+        if spec is not None:
+            from afp_adapters.pi05.tiny import save_tiny_sizes
+
+            save_tiny_sizes(path, spec)
+
+    def loader_of(self, policy: nn.Module | None) -> dict[str, Any]:
+        """LeRobot's own loader; a tiny build's sizes are fixed in lerobot's code, so it needs afp's."""
+        if policy is not None and self.is_tiny(policy):
+            return {"loader": "afp_adapters.pi05.tiny:from_pretrained", "loader_needs_afp": True}
+        return {"loader": "lerobot.policies.pi05.modeling_pi05:PI05Policy.from_pretrained", "loader_needs_afp": False}
+
+    # -- grid -------------------------------------------------------------------------------------------
+    def image_fit(self, policy: nn.Module) -> ImageFit:
+        h, w = unwrap_policy(policy).config.image_resolution
+        return ImageFit(target_height=int(h), target_width=int(w), resize="keep_aspect", pad="centre")
+
+    def tokens_per_side(self, policy: nn.Module) -> int:
+        policy = unwrap_policy(policy)
+        vc = paligemma_with_expert(policy).paligemma.config.vision_config
+        size = int(policy.config.image_resolution[0])
+        if size % vc.patch_size:
+            raise ValueError(f"image_resolution {size} is not a multiple of the SigLIP patch size {vc.patch_size}")
+        return size // vc.patch_size
+
+    def token_grid(self, policy: nn.Module, batch: Mapping[str, Any]) -> TokenGrid:
+        side = self.tokens_per_side(policy)
+        n = side * side
+        fit = self.image_fit(policy)
+        views = [ViewGrid(camera=k, offset=i * n, rows=side, cols=side, fit=fit)
+                 for i, k in enumerate(self.present_cameras(policy, batch))]
+        return TokenGrid(tuple(views))
+
+    # -- capture ----------------------------------------------------------------------------------------
+    def counted_layers(self, policy: nn.Module) -> list[int]:
+        policy = unwrap_policy(policy)
+        trained = []
+        for i, (vl, el) in enumerate(zip(vlm_layers(policy), expert_layers_of(policy), strict=True)):
+            params = (list(el.self_attn.q_proj.parameters()) + list(el.self_attn.k_proj.parameters())
+                      + list(vl.self_attn.k_proj.parameters()))
+            if requires_grad_any(params):
+                trained.append(i)
+        return self.select_layers(trained, "action-row attention")
+
+    def attention_capture(
+        self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
+    ) -> ContextManager[AttentionRecord]:
+        """Record the action rows of every counted layer over the image tokens (public: the lerobot-train
+        integration calls it around the policy's own forward)."""
+        policy = unwrap_policy(policy)
+        grid = self.token_grid(policy, batch)
+        layers = self.capture_layers(policy, "action-row attention")
+        n_cams = len(policy.config.image_features)  # present and empty cameras all enter the prefix
+        side = self.tokens_per_side(policy)
+        tokens = batch.get("observation.language.tokens")
+        q_len = None
+        if isinstance(tokens, torch.Tensor):
+            q_len = n_cams * side * side + tokens.shape[1] + int(policy.config.chunk_size)
+        return recording(grid, reference, pi05_recorder(policy, layers, query_len=q_len))
+
+    def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
+        info: dict[str, Any] = {}
+        extra: dict[str, Any] = {"tiny_option": "build_policy(meta, {'tiny': True}) or --set policy.tiny=true"}
+        if policy is not None:
+            policy = unwrap_policy(policy)
+            side = self.tokens_per_side(policy)
+            cams = self.camera_keys(policy)
+            info = {
+                "tiny": self.is_tiny(policy),
+                "cameras": cams,
+                "tokens_per_camera": {c: f"{side}x{side}" for c in cams},
+                "trained_layers": self.counted_layers(policy),
+                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
+            }
+            extra.update({
+                "train_expert_only": bool(policy.config.train_expert_only),
+                "freeze_vision_encoder": bool(policy.config.freeze_vision_encoder),
+                "gradient_checkpointing": bool(policy.config.gradient_checkpointing),
+            })
+        return AdapterInfo(
+            name=self.name,
+            policy_class="lerobot.policies.pi05.modeling_pi05.PI05Policy",
+            attention="gemma's eager_attention_forward as called by compute_layer_complete (joint VLM + expert "
+                      "attention); the probabilities it returns",
+            query_rows="the last chunk_size query rows (the action/suffix tokens)",
+            layers="layers whose action-row attention is trained (all layers by default); mean over layers, "
+                   "heads and action rows",
+            image_fit="resize_with_pad_torch to image_resolution, centred padding; per camera "
+                      "(image_resolution / patch_size)^2 SigLIP tokens in raster order",
+            checkpoint_format="lerobot",
+            extra=extra,
+            **info,
+            **self.loader_of(policy),
+        )
