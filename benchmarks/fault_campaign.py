@@ -2,11 +2,12 @@
 
 One uninterrupted reference run, then ``--kills`` runs of the real CLI (ACT adapter, toy dataset), each
 SIGKILLed at a uniformly random moment of its expected wall time (``save_every=1``, so many kills land inside a
-checkpoint save), then continued: ``--resume`` when the run left a checkpoint, a plain rerun otherwise. Every
+checkpoint save; ``--in-save`` of them are aimed: killed the moment a ``.tmp_step_*`` folder appears, after a
+random number of completed saves), then continued: ``--resume`` when the run left a checkpoint, a plain rerun otherwise. Every
 case must end with trainable weights bit-identical to the reference and no temporary folder left. Prints
 one line per case and the counts; ``--json`` writes them.
 
-    python benchmarks/fault_campaign.py [--kills 20] [--steps 4] [--seed 0] [--json out.json]
+    python benchmarks/fault_campaign.py [--kills 20] [--in-save 0.5] [--steps 4] [--seed 0] [--json out.json]
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def main() -> None:
     ap.add_argument("--kills", type=int, default=20)
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--in-save", type=float, default=0.5, help="fraction of kills aimed inside a checkpoint save")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     rnd = random.Random(args.seed)
@@ -66,13 +68,23 @@ def main() -> None:
     cases = []
     for i in range(args.kills):
         out = work / f"case{i:02d}"
-        at = rnd.uniform(0.0, wall)
-        proc = cli(dataset, out, args.steps)
-        deadline = time.perf_counter() + at
-        while time.perf_counter() < deadline and proc.poll() is None:
-            time.sleep(0.01)
         ckpts = out / "checkpoints"
-        in_save = ckpts.is_dir() and any(p.name.startswith(".tmp_step_") for p in ckpts.iterdir())
+        aimed = rnd.random() < args.in_save
+        at = rnd.uniform(0.0, 0.9 * wall)
+        nth_save = rnd.randrange(args.steps)  # kill inside the save of step nth_save + 1
+        proc = cli(dataset, out, args.steps)
+        start = time.perf_counter()
+
+        def saving() -> bool:
+            try:
+                return any(p.name.startswith(f".tmp_step_{nth_save + 1:08d}") for p in ckpts.iterdir())
+            except FileNotFoundError:
+                return False
+
+        while proc.poll() is None and not (saving() if aimed else time.perf_counter() - start >= at):
+            time.sleep(0.002)
+        in_save = saving()
+        at = time.perf_counter() - start
         finished = proc.poll() is not None
         if not finished:
             proc.send_signal(signal.SIGKILL)
@@ -84,7 +96,7 @@ def main() -> None:
         ok = rc == 0 and (out / "policy").is_dir()
         identical = ok and all(torch.equal(reference[k], v) for k, v in final_weights(out, args.steps).items())
         left = sorted(p.name for p in ckpts.iterdir() if p.name.startswith(".")) if ckpts.is_dir() else []
-        case = {"case": i, "kill_at_s": round(at, 2), "finished_before_kill": finished, "inside_save": in_save,
+        case = {"case": i, "aimed_at_save": aimed, "kill_at_s": round(at, 2), "finished_before_kill": finished, "inside_save": in_save,
                 "logged_steps_at_kill": steps_before, "stale_after_kill": stale, "resumed": resumed, "rc": rc,
                 "bit_identical": identical, "stale_at_end": left}
         cases.append(case)
