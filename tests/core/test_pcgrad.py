@@ -83,7 +83,9 @@ def test_projected_afp_gradient_never_opposes_action_gradient(seed, lam):
     # after projection, the AFP part has a non-negative component along g_act
     afp_part = (total - g_act) / lam if lam > 1e-6 else None
     if afp_part is not None:
-        assert afp_part @ g_act >= -1e-3 * (1 + g_act.norm() * afp_part.norm())
+        # float32 rounding of ``total`` (~8 eps |g_act|) is magnified by 1 / lam in ``afp_part``
+        rounding = 8 * torch.finfo(torch.float32).eps * g_act.norm() ** 2 / lam
+        assert afp_part @ g_act >= -1e-3 * (1 + g_act.norm() * afp_part.norm()) - rounding
     assert -1 - 1e-9 <= stats.cosine <= 1 + 1e-9
 
 
