@@ -120,11 +120,20 @@ def eval_cmd(
     out: Annotated[Optional[Path], out_option("Results folder (default runs/sim_eval/<task>_<setting>).")] = None,
     horizon: Annotated[Optional[int], typer.Option("--horizon", help="Steps per rollout (default: the task's).")] = None,
     device: Annotated[str, device_option("torch device for the policy: cpu, cuda[:N] or mps.")] = "cpu",
+    workers: Annotated[int, typer.Option("--workers", "-j", help="Parallel rollout processes (each loads the policy; same results as 1).")] = 1,
 ) -> None:
     """Closed-loop rollouts of a saved policy; success rate with a Wilson 95% interval, JSON + PNG strips."""
     from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    from afp.sim.evaluate import evaluate, loader_for_adapter
+    from afp.sim.evaluate import RolloutResult, evaluate_policy
     from afp.sim.scene import check_setting
     from afp.sim.tasks import get_task
 
@@ -132,11 +141,20 @@ def eval_cmd(
     setting = check_setting(setting)
     out = out or Path("runs") / "sim_eval" / f"{spec.name}_{setting}"
     console = Console()
-    loaded = loader_for_adapter(adapter)(policy, device=device) if adapter else None
-    report = evaluate(
-        loaded, spec.name, setting, episodes, seed, out, policy_label=str(policy), adapter=adapter, horizon=horizon,
-        on_rollout=lambda r: console.print(f"episode {r.episode} seed {r.seed}: {'success' if r.success else 'fail'} ({r.steps} steps)"),
-    )  # fmt: skip
+    columns = (TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+               TimeElapsedColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console) as bar:
+        job = bar.add_task(f"{spec.name} {setting} rollouts", total=episodes, info="")
+        wins = [0, 0]
+
+        def on_rollout(r: RolloutResult) -> None:
+            wins[0] += r.success
+            wins[1] += 1
+            bar.console.print(f"episode {r.episode} seed {r.seed}: {'success' if r.success else 'fail'} ({r.steps} steps)")
+            bar.update(job, advance=1, info=f"successes {wins[0]}/{wins[1]}")
+
+        report = evaluate_policy(policy, spec.name, setting, episodes, seed, out, adapter=adapter, device=device,
+                                 workers=workers, horizon=horizon, on_rollout=on_rollout)
     lo, hi = report.wilson95
     console.print(
         f"[bold]{spec.name} {setting}[/]: success {report.successes}/{report.episodes} = {report.success_rate:.2f} "

@@ -153,14 +153,14 @@ def _diagnose_stage(cfg: DemoConfig, paths: DemoPaths, policies: dict[str, str])
 
 
 def _eval_stage(cfg: DemoConfig, paths: DemoPaths, which: str, setting: str, policy_dir: str) -> dict[str, Any]:
-    from afp.sim.evaluate import evaluate, loader_for_adapter
+    from afp.sim.evaluate import evaluate_policy
 
     out = paths.evals[(which, setting)]
-    loaded = loader_for_adapter(cfg.policy.adapter)(policy_dir, device="cpu")
-    rep = evaluate(loaded, cfg.data.task, setting, cfg.eval.episodes, cfg.eval.seed, out, policy_label=which,
-                   adapter=cfg.policy.adapter, horizon=cfg.eval.horizon,
-                   on_rollout=lambda r: print(f"  {which} {setting} episode {r.episode} (seed {r.seed}): "
-                                              f"{'success' if r.success else 'fail'} in {r.steps} steps"))
+    # data.workers simulation processes roll out too; the per-episode results do not depend on it.
+    rep = evaluate_policy(policy_dir, cfg.data.task, setting, cfg.eval.episodes, cfg.eval.seed, out, policy_label=which,
+                          adapter=cfg.policy.adapter, device="cpu", workers=cfg.data.workers, horizon=cfg.eval.horizon,
+                          on_rollout=lambda r: print(f"  {which} {setting} episode {r.episode} (seed {r.seed}): "
+                                                     f"{'success' if r.success else 'fail'} in {r.steps} steps"))
     d = asdict(rep)
     d["out"] = str(out)
     return d

@@ -1,0 +1,104 @@
+"""`afp sim eval --workers N`: rollouts in spawned processes give the serial run's per-episode results."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from afp.cli.sim import app
+from afp.sim.evaluate import EvalError, map_in_workers
+
+CAMS = ("agentview", "robot0_eye_in_hand")
+SIZE = 48
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Workers run one torch thread; the serial run here does too, so even the last float bits agree.
+
+    (With a different thread count the policy's reductions may round differently: the per-episode
+    outcomes agree, the frames of a long rollout may then differ by a pixel level.)
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def tiny_act(tmp_path_factory) -> Path:
+    """A randomly initialised small ACT with made-up normalisation stats, saved the way LeRobot saves policies."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    inputs = {f"observation.images.{c}": PolicyFeature(FeatureType.VISUAL, (3, SIZE, SIZE)) for c in CAMS}
+    inputs["observation.state"] = PolicyFeature(FeatureType.STATE, (9,))
+    cfg = ACTConfig(
+        input_features=inputs, output_features={"action": PolicyFeature(FeatureType.ACTION, (7,))},
+        chunk_size=4, n_action_steps=2, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1,
+        n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, device="cpu",
+    )  # fmt: skip
+    stats = {f"observation.images.{c}": {"mean": np.full((3, 1, 1), 0.5), "std": np.full((3, 1, 1), 0.25)} for c in CAMS}
+    stats["observation.state"] = {"mean": np.zeros(9), "std": np.ones(9)}
+    stats["action"] = {"mean": np.zeros(7), "std": np.full(7, 0.5)}  # actions of size ~1: the arm visibly moves
+    torch.manual_seed(0)
+    policy = ACTPolicy(cfg)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=stats)
+    path = tmp_path_factory.mktemp("policy") / "act"
+    for part in (policy, pre, post):
+        part.save_pretrained(path)
+    return path
+
+
+def _eval(policy: Path, out: Path, workers: int) -> dict:
+    args = ["eval", "--policy", str(policy), "--task", "lift", "--setting", "ood", "--episodes", "3", "--seed", "21",
+            "--horizon", "4", "--out", str(out), "--workers", str(workers)]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    return json.loads((out / "results.json").read_text())
+
+
+def test_two_workers_give_the_serial_per_episode_results(tiny_act, tmp_path):
+    t0 = time.perf_counter()
+    serial = _eval(tiny_act, tmp_path / "w1", 1)
+    t1 = time.perf_counter()
+    parallel = _eval(tiny_act, tmp_path / "w2", 2)
+    print(f"workers=1 {t1 - t0:.1f}s, workers=2 {time.perf_counter() - t1:.1f}s (including process start)")
+    assert serial["workers"] == 1 and parallel["workers"] == 2
+    assert [r["seed"] for r in parallel["rollouts"]] == [21, 22, 23]  # sorted by episode, whatever finished first
+    for key in ("episodes", "successes", "success_rate", "wilson95", "cameras", "image_size"):
+        assert serial[key] == parallel[key], key
+    assert serial["rollouts"] == parallel["rollouts"]  # success, steps, distractors, strip name per episode
+    for r in serial["rollouts"]:
+        # The strips are frames of each trajectory: equal bytes mean equal rollouts, step by step.
+        a, b = (tmp_path / w / r["strip"] for w in ("w1", "w2"))
+        assert a.read_bytes() == b.read_bytes(), r["strip"]
+    # The policy really acts: the frames of one rollout change as the arm moves.
+    from PIL import Image
+
+    strip = np.asarray(Image.open(tmp_path / "w1" / serial["rollouts"][0]["strip"]))
+    assert not np.array_equal(strip[:SIZE, :SIZE], strip[:SIZE, -SIZE:])
+
+
+def test_a_dying_worker_is_an_error_not_a_hang():
+    t0 = time.perf_counter()
+    with pytest.raises(EvalError, match="worker process died"):
+        map_in_workers(os._exit, [(3,), (3,)], workers=2)
+    assert time.perf_counter() - t0 < 60
+    # a worker's own exception comes back as itself
+    with pytest.raises(ValueError, match="invalid literal"):
+        map_in_workers(int, [("12",), ("x",)], workers=2)
+
+
+def test_bad_worker_count_is_a_usage_error(tiny_act, tmp_path):
+    r = CliRunner().invoke(app, ["eval", "--policy", str(tiny_act), "--task", "lift", "--workers", "0", "--out", str(tmp_path)])
+    assert r.exit_code == 2 and "--workers must be >= 1" in r.output
