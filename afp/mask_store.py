@@ -14,10 +14,18 @@ Reading is per frame: a file's safetensors header is parsed (and checked against
 then each :meth:`MaskStore.get` is one ``pread`` of that frame's bytes, so random access over a whole
 dataset costs about what the dataset's own frame reads cost (a bounded LRU keeps the open files). Writes
 go through :mod:`afp.atomic`: temporary file, fsync, rename, fsync of the folder.
+
+Several writers may fill one store at once (``afp masks predict --shard I/N``, on one machine or on
+several sharing a file system), each writing its own episodes. Two lock files make that safe:
+``index.lock`` (exclusive ``flock``) serialises ``index.json`` updates, which re-read the index on disk
+and merge into it, so no writer drops another's cameras or metadata; each write holds a shared lock on
+``writers.lock`` from its temporary file to the rename, and a new writer removes the temporaries of
+killed writers only under an exclusive lock there, so never a file that a live writer is filling.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -31,6 +39,11 @@ from safetensors.torch import save_file
 
 from afp.atomic import atomic_write_bytes, atomic_write_with, remove_stale_temps, storage_errors
 from afp.errors import UserError
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: one writer at a time, as before
+    fcntl = None  # type: ignore[assignment]
 
 FORMAT = "afp-mask-store"
 VERSION = 1
@@ -167,10 +180,12 @@ class MaskStore:
         if create:
             with storage_errors(self.root, "create the mask store"):
                 self.root.mkdir(parents=True, exist_ok=True)
-            remove_stale_temps(self.root, STALE_PREFIXES)
-            if not index.exists():
-                self._index = {"format": FORMAT, "version": VERSION, "cameras": {}, "meta": {}}
-                self._write_index()
+            self._remove_stale_temps()
+            with self._index_lock():
+                if not index.exists():
+                    self._index = {"format": FORMAT, "version": VERSION, "cameras": {}, "meta": {}}
+                    with self._writing():
+                        atomic_write_bytes(index, json.dumps(self._index, indent=2).encode())
         if not index.exists():
             raise MaskStoreError(f"{self.root} is not a mask store (no index.json); create one with MaskStore(path, create=True)")
         try:
@@ -195,8 +210,57 @@ class MaskStore:
         self._index.setdefault("meta", {}).update(meta)
         self._write_index()
 
+    @contextlib.contextmanager
+    def _lock(self, name: str, how: int):
+        """``flock(how)`` on ``STORE/<name>`` for the body; released when its descriptor closes."""
+        if fcntl is None:
+            yield True
+            return
+        with storage_errors(self.root / name, "lock"):
+            fd = os.open(self.root / name, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            try:
+                fcntl.flock(fd, how)
+            except BlockingIOError:
+                yield False
+                return
+            yield True
+        finally:
+            os.close(fd)
+
+    def _remove_stale_temps(self) -> None:
+        """Remove killed writers' temporaries, unless another writer is in the middle of a write."""
+        with self._lock("writers.lock", fcntl.LOCK_EX | fcntl.LOCK_NB if fcntl else 0) as alone:
+            if alone:
+                remove_stale_temps(self.root, STALE_PREFIXES)
+
+    def _index_lock(self):
+        """Exclusive lock around a read-merge-write of ``index.json``."""
+        return self._lock("index.lock", fcntl.LOCK_EX if fcntl else 0)
+
+    def _writing(self):
+        """Shared lock held while a temporary file exists, so a starting writer does not delete it."""
+        return self._lock("writers.lock", fcntl.LOCK_SH if fcntl else 0)
+
     def _write_index(self) -> None:
-        atomic_write_bytes(self.root / "index.json", json.dumps(self._index, indent=2).encode())
+        """Merge this writer's cameras and metadata into the index on disk (other writers may have added theirs)."""
+        path = self.root / "index.json"
+        with self._index_lock():
+            try:
+                disk = json.loads(path.read_text())
+            except (OSError, ValueError):
+                disk = {}
+            if isinstance(disk, dict) and disk.get("format") == FORMAT:
+                cameras = dict(disk.get("cameras", {}))
+                for name, size in self._index["cameras"].items():
+                    if name in cameras and list(cameras[name]) != list(size):
+                        raise MaskStoreError(f"camera {name!r}: size {list(size)} != {list(cameras[name])}, written to "
+                                             f"{self.root} by another writer; every writer of a store needs the same cameras")
+                    cameras[name] = size
+                self._index = {**disk, **{k: v for k, v in self._index.items() if k not in ("cameras", "meta")},
+                               "cameras": cameras, "meta": {**disk.get("meta", {}), **self._index.get("meta", {})}}
+            with self._writing():
+                atomic_write_bytes(path, json.dumps(self._index, indent=2).encode())
 
     def episodes(self) -> list[int]:
         out = []
@@ -211,6 +275,10 @@ class MaskStore:
 
     def has_episode(self, episode: int) -> bool:
         return self.episode_path(episode).exists()
+
+    def episode_shapes(self, episode: int) -> dict[str, tuple[int, int, int]]:
+        """``{camera: (n_frames, H, W)}`` from the episode file's header (checked against its size), no data read."""
+        return {name: tuple(info[2]) for name, info in self._file(int(episode)).tensors.items()}  # type: ignore[misc]
 
     # -- writing --------------------------------------------------------------------------------------
     def write_episode(self, episode: int, masks: Mapping[str, torch.Tensor]) -> None:
@@ -251,7 +319,8 @@ class MaskStore:
             self._write_index()
         path = self.episode_path(episode)
         meta = {"episode": str(int(episode)), "n_frames": str(n_frames)}
-        atomic_write_with(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+        with self._writing():
+            atomic_write_with(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
         self._forget(int(episode))
 
     # -- reading --------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import typer
 
 from afp.cli.errors import AfpTyper
 from afp.cli.options import DatasetOpt, DeviceOpt, dataset_option, out_option
+from afp.errors import UserError
 
 app = AfpTyper(
     help="Write masks for a LeRobot dataset with a trained masker (a mask store), and show them.",
@@ -29,22 +30,45 @@ def predict_cmd(
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Redo episodes already in the store.")] = False,
     write_dataset: Annotated[Optional[Path], typer.Option("--write-dataset", help="Also write a dataset copy with the masks as features.")] = None,
     no_progress: Annotated[bool, typer.Option("--no-progress", help="No progress bar.")] = False,
+    shard: Annotated[Optional[str], typer.Option("--shard", help="I/N: only episodes with index % N == I; N runs may share one --out at once.")] = None,
 ) -> None:
     """Predict masks for every episode and camera; resumable (finished episodes are skipped).
 
     Example: afp masks predict --model runs/masker --dataset data/lift --out data/lift/afp_masks
+
+    Sharded over 4 processes or machines (one shared --out), then checked:
+    afp masks predict ... --shard 0/4   (and 1/4, 2/4, 3/4);   afp masks verify --store S --dataset D
     """
     from rich.console import Console
 
-    from afp.masker.predict import predict_dataset, write_masks_into_dataset
+    from afp.masker.predict import parse_shard, predict_dataset, write_masks_into_dataset
 
+    parts = parse_shard(shard) if shard is not None else None  # a bad value fails before anything loads
+    if parts is not None and write_dataset is not None:
+        raise UserError("--write-dataset needs every episode: run it once all shards are done, without --shard")
     console = Console(stderr=True, soft_wrap=True)
     result = predict_dataset(model, dataset, out, cameras=camera, episodes=episode, batch_size=batch_size,
                              short_side=short_side, device=device, overwrite=overwrite,
-                             progress=not no_progress, console=console)
+                             progress=not no_progress, console=console, shard=parts)
     if write_dataset is not None:
         path = write_masks_into_dataset(dataset, result.store, write_dataset, progress=not no_progress)
         console.print(f"dataset copy with mask features: {path}")
+
+
+@app.command("verify")
+def verify_cmd(
+    store: Annotated[Path, typer.Option("--store", "-s", help="Mask store.")],
+    dataset: Annotated[Path, dataset_option("LeRobot v3 dataset the masks belong to.")],
+    camera: Annotated[Optional[list[str]], typer.Option("--camera", help="Only these cameras (repeatable).")] = None,
+) -> None:
+    """Check that the store has an intact file, with every camera's frames, for every episode of the dataset.
+
+    Exit code 0 when complete; 2 with the missing and damaged episodes named otherwise.
+    """
+    from afp.masker.predict import verify_store
+
+    res = verify_store(store, dataset, cameras=camera)
+    typer.echo(f"{res.store}: complete, {res.episodes} episodes, {res.frames} frames, cameras {res.cameras}")
 
 
 @app.command("show")

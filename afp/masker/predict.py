@@ -4,25 +4,50 @@ Every episode and camera is cut into ``T``-frame windows (the last one shifted b
 episode's last frame), windows are batched through the masker at short side ``short_side``, and the
 masks are resized back to the camera's resolution so ``afp finetune --masks`` pools them with the same
 image fit as the frames. One store file per episode, written atomically: a rerun skips finished
-episodes (``overwrite=False``), so an interrupted run resumes where it stopped.
+episodes (``overwrite=False``; a file that is damaged or has the wrong frames or cameras is redone), so an
+interrupted run resumes where it stopped.
+
+``shard=(I, N)`` predicts only the episodes whose index ``% N == I``: N processes (or machines sharing a
+file system) fill one store at once, each writing only its own episodes' files (the store merges their
+index updates under a lock). An episode's masks depend on its frames and the checkpoint only, so the
+store equals a one-process run's, file for file. A shard refuses a store begun with another checkpoint;
+each shard reports what is still missing when it ends, and :func:`verify_store` (``afp masks verify``)
+checks that every episode is there.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
+from afp.atomic import sha256_file
 from afp.constants import MASK_STORE_DIRNAME, camera_short_name, is_mask_key, mask_feature_key
-from afp.errors import OutputExistsError
-from afp.mask_store import MaskStore
-from afp.masker.checkpoint import MaskerCheckpointError, load_masker
+from afp.errors import OutputExistsError, UserError
+from afp.mask_store import MaskStore, MaskStoreError
+from afp.masker.checkpoint import MODEL_FILE, MaskerCheckpointError, checkpoint_dir, load_masker
 from afp.masker.data import resize_short_side, window_indices
 from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot
 from afp.masker.text import CachedTextEncoder, build_text_encoder
+
+
+class ShardError(UserError, ValueError):
+    """A ``--shard`` value that does not name one of N shards."""
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"I/N"`` -> ``(I, N)`` with ``0 <= I < N``: this process takes the episodes with index % N == I."""
+    parts = str(text).strip().split("/")
+    try:
+        i, n = (int(p) for p in parts)
+    except ValueError:
+        raise ShardError(f"--shard {text!r} is not I/N (two integers, e.g. 0/4 for the first of 4 shards)") from None
+    if n < 1 or not 0 <= i < n:
+        raise ShardError(f"--shard {text!r}: need N >= 1 and 0 <= I < N (shards of N=4 are 0/4, 1/4, 2/4, 3/4)")
+    return i, n
 
 
 @dataclass
@@ -32,6 +57,8 @@ class PredictResult:
     episodes_skipped: list[int]
     frames: int
     seconds: float
+    #: Episodes of the dataset (all shards) absent or damaged in the store when this run ended.
+    missing: list[int] = field(default_factory=list)
 
     @property
     def frames_per_second(self) -> float:
@@ -86,15 +113,35 @@ def _episode_frames(dataset, start: int, stop: int, keys: list[str]) -> dict[str
     return {k: torch.stack(v) for k, v in cols.items()}
 
 
+def _intact(store: MaskStore, episode: int, n_frames: int, cameras: list[str]) -> bool:
+    """The episode's file is readable and holds ``n_frames`` masks for each of ``cameras``."""
+    if not store.has_episode(episode):
+        return False
+    try:
+        shapes = store.episode_shapes(episode)
+    except MaskStoreError:
+        return False
+    return all(c in shapes and shapes[c][0] == n_frames for c in cameras)
+
+
 def predict_dataset(checkpoint: str | Path, dataset_root: str | Path, out: str | Path | None = None, *,
                     repo_id: str | None = None, cameras: list[str] | None = None, episodes: list[int] | None = None,
                     batch_size: int = 8, short_side: int | None = None, device: str = "cpu",
-                    overwrite: bool = False, progress: bool = True, console=None) -> PredictResult:
-    """Write masks for every (selected) episode and camera of a LeRobot dataset into a mask store."""
+                    overwrite: bool = False, progress: bool = True, console=None,
+                    shard: tuple[int, int] | str | None = None) -> PredictResult:
+    """Write masks for every (selected) episode and camera of a LeRobot dataset into a mask store.
+
+    ``shard=(I, N)`` (or ``"I/N"``) writes only the episodes with index % N == I; N such runs may share
+    one store at the same time.
+    """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     console = console or Console()
+    if isinstance(shard, str):
+        shard = parse_shard(shard)
+    elif shard is not None:
+        shard = parse_shard(f"{shard[0]}/{shard[1]}")
     ds = open_lerobot(dataset_root, repo_id)
     keys = list(ds.meta.camera_keys)
     if cameras:
@@ -112,18 +159,32 @@ def predict_dataset(checkpoint: str | Path, dataset_root: str | Path, out: str |
         if missing:
             raise DataSourceError(f"episodes {missing} are not in {dataset_root} (it has {len(have)} episodes)")
         bounds = [b for b in bounds if b[0] in set(episodes)]
+    all_bounds = bounds
+    if shard is not None:
+        bounds = [b for b in bounds if b[0] % shard[1] == shard[0]]
     store_path = Path(out) if out else Path(dataset_root) / MASK_STORE_DIRNAME
     predictor = MaskPredictor(checkpoint, device=device, short_side=short_side, batch_size=batch_size)
     store = MaskStore(store_path, create=True)
-    store.set_meta(model=str(Path(checkpoint).resolve()), text_encoder=predictor.text.name,
-                   num_frames=predictor.num_frames, short_side=predictor.short_side,
-                   dataset=str(Path(dataset_root).resolve()))
+    meta = {"model": str(Path(checkpoint).resolve()), "model_sha256": sha256_file(checkpoint_dir(checkpoint) / MODEL_FILE),
+            "text_encoder": predictor.text.name, "num_frames": predictor.num_frames, "short_side": predictor.short_side}
+    if shard is not None and not overwrite and store.episodes():
+        # Shards (possibly on other machines, with other paths) must all predict with the same masker.
+        old = store.meta
+        clash = {k: (old[k], v) for k, v in meta.items() if k != "model" and k in old and old[k] != v}
+        if clash:
+            raise MaskStoreError(f"{store_path} holds masks from another masker setup {clash} (store, this run); "
+                                 "run every shard with the same --model and --short-side, or use a new --out")
+    store.set_meta(**meta, dataset=str(Path(dataset_root).resolve()))
     written, skipped, frames = [], [], 0
     seconds = 0.0
-    todo = [b for b in bounds if overwrite or not store.has_episode(b[0])]
+    names = [camera_short_name(k) for k in keys]
+    todo = [b for b in bounds if overwrite or not _intact(store, b[0], b[2] - b[1], names)]
     skipped = [b[0] for b in bounds if b not in todo]
+    redo = [b[0] for b in todo if not overwrite and store.has_episode(b[0])]
     if skipped:
         console.print(f"skipping {len(skipped)} episode(s) already in {store_path}")
+    if redo:
+        console.print(f"redoing {len(redo)} damaged or incomplete episode file(s): {redo[:10]}")
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                   TimeRemainingColumn(), console=console, disable=not progress) as prog:
         task = prog.add_task("predict masks", total=sum(b[2] - b[1] for b in todo) * len(keys), info="")
@@ -139,13 +200,54 @@ def predict_dataset(checkpoint: str | Path, dataset_root: str | Path, out: str |
             store.write_episode(ep, masks)
             written.append(ep)
             prog.update(task, info=f"episode {ep}: {frames / max(seconds, 1e-9):.1f} frames/s")
-    result = PredictResult(store_path, written, skipped, frames, seconds)
+    missing = [b[0] for b in all_bounds if not _intact(store, b[0], b[2] - b[1], names)]
+    store.close()
+    result = PredictResult(store_path, written, skipped, frames, seconds, missing)
+    part = f" (shard {shard[0]}/{shard[1]}: {len(bounds)} of {len(all_bounds)} episodes)" if shard else ""
     if frames:
-        console.print(f"wrote {len(written)} episode(s), {frames} frames to {store_path}: "
+        console.print(f"wrote {len(written)} episode(s), {frames} frames to {store_path}{part}: "
                       f"{result.frames_per_second:.1f} frames/s (model time, decoding excluded)")
     else:
-        console.print(f"nothing to do: all {len(skipped)} episode(s) are already in {store_path}")
+        console.print(f"nothing to do{part}: all {len(skipped)} episode(s) are already in {store_path}")
+    if missing:
+        console.print(f"{len(missing)} of {len(all_bounds)} episodes not (intact) in the store yet (other shards running "
+                      f"or not started): {missing[:10]}; `afp masks verify` checks the store once all shards are done")
+    elif shard is not None:
+        console.print(f"store complete: all {len(all_bounds)} episodes present")
     return result
+
+
+@dataclass
+class VerifyResult:
+    store: Path
+    episodes: int
+    cameras: dict[str, list[int]]
+    frames: int
+
+
+def verify_store(store_path: str | Path, dataset_root: str | Path, *, repo_id: str | None = None,
+                 cameras: list[str] | None = None) -> VerifyResult:
+    """Check that the store holds an intact file for every episode of the dataset, with every camera's frames.
+
+    Raises :class:`MaskStoreError` naming the missing and damaged episodes (rerun ``afp masks predict``
+    with the same arguments: it redoes exactly those).
+    """
+    ds = open_lerobot(dataset_root, repo_id)
+    store = MaskStore(store_path)
+    names = sorted({camera_short_name(c) for c in cameras} if cameras else {camera_short_name(k) for k in ds.meta.camera_keys})
+    unknown = sorted(set(names) - set(store.cameras))
+    if unknown:
+        raise MaskStoreError(f"{store_path} has no masks for cameras {unknown} (it has {sorted(store.cameras)})")
+    bounds = episode_bounds(ds)
+    missing = [ep for ep, _, _, _ in bounds if not store.has_episode(ep)]
+    damaged = [ep for ep, a, b, _ in bounds if ep not in missing and not _intact(store, ep, b - a, names)]
+    store.close()
+    if missing or damaged:
+        raise MaskStoreError(f"{store_path} is incomplete: {len(missing)} of {len(bounds)} episodes missing {missing[:10]}, "
+                             f"{len(damaged)} damaged or with the wrong frames {damaged[:10]}; rerun afp masks predict "
+                             "(every shard) with the same arguments to fill them in")
+    return VerifyResult(Path(store_path), len(bounds), {n: store.cameras[n] for n in names},
+                        sum(b - a for _, a, b, _ in bounds))
 
 
 def write_masks_into_dataset(dataset_root: str | Path, store_path: str | Path, out_root: str | Path, *,
