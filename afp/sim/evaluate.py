@@ -4,7 +4,10 @@ The policy runs exactly as a user would deploy it: loaded with LeRobot's own ``f
 its saved pre/post-processors, fed raw camera frames and the robot state through LeRobot's
 ``predict_action``. Nothing from afp touches the policy at inference (AFP only changes training).
 Episode ``i`` uses scene seed ``seed + i``, so any two policies evaluated with the same ``--seed`` face
-the same layouts and the same distractors.
+the same layouts and the same distractors; torch, numpy and ``random`` are seeded with it too for the
+episode, so a stochastic policy's rollout depends on its seed alone. That is what lets
+:func:`evaluate_policy` with ``workers=N`` run episodes in N processes and still give the serial run's
+per-episode results (bit for bit when the serial run also uses one torch thread).
 """
 
 from __future__ import annotations
