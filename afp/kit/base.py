@@ -46,6 +46,14 @@ class AdapterBase:
 
         return toy_case(self, workdir, {"tiny": True})
 
+    def saved_state(self, policy: nn.Module) -> Mapping[str, torch.Tensor]:
+        """The state a reload of ``save_policy``'s folder must hold (the contract's ``save_reload`` compares).
+
+        The policy's own ``state_dict`` by default; an adapter whose save transforms the weights (OpenVLA
+        merges LoRA when it loads a LoRA folder) returns what its loader gives back.
+        """
+        return unwrap_policy(policy).state_dict()
+
     def policy_loss(self, policy: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
         """The policy's own training loss, ``(loss, info)``; LeRobot policies' ``forward`` already is this."""
         return policy.forward(dict(batch))

@@ -519,7 +519,9 @@ def check_save_reload(case: ContractCase) -> str:
     if block and report["afp_modules"]:
         _fail(f"the loader imported afp modules although loader_needs_afp is False: {report['afp_modules'][:3]}")
     loaded = torch.load(out, weights_only=True)
-    saved = {k: v.detach().cpu() for k, v in unwrap_policy(case.policy).state_dict().items()}
+    state_of = getattr(case.adapter, "saved_state", None)
+    state = state_of(case.policy) if callable(state_of) else unwrap_policy(case.policy).state_dict()
+    saved = {k: v.detach().cpu() for k, v in state.items()}
     missing, extra = sorted(set(saved) - set(loaded)), sorted(set(loaded) - set(saved))
     if missing or extra:
         _fail(f"the reloaded state_dict differs in names: missing {missing[:3]} ({len(missing)}), unexpected "

@@ -373,6 +373,10 @@ class OpenVLAAdapter(AdapterBase):
             "input_sizes": [[3, size, size]] * n, "means": proc.settings.image_means, "stds": proc.settings.image_stds,
         }, indent=2))
 
+    def saved_state(self, policy: nn.Module) -> Mapping[str, torch.Tensor]:
+        """The native loader merges a saved LoRA folder into full weights: that is what a reload holds."""
+        return self._merged_copy(policy).state_dict()
+
     @staticmethod
     def _merged_copy(policy: nn.Module) -> nn.Module:
         """The base model with LoRA merged in, as a separate module (the training policy is left as it is)."""

@@ -148,7 +148,7 @@ def test_eval_names_bad_inputs(tmp_path):
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "lift"])
     assert r.exit_code == 2 and "not a saved LeRobot policy" in r.output
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "lift", "--adapter", "nope"])
-    assert r.exit_code == 2 and "no evaluation loader" in r.output
+    assert r.exit_code == 2 and "unknown adapter 'nope'" in r.output and "adapters with LeRobot checkpoints" in r.output
     r = CliRunner().invoke(app, ["eval", "--policy", str(tmp_path), "--task", "juggle"])
     assert r.exit_code == 2 and "unknown task" in r.output
 
