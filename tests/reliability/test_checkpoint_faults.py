@@ -25,7 +25,7 @@ from afp.trainer import finetune
 
 TINY_ACT = ["policy.dim_model=32", "policy.n_heads=4", "policy.dim_feedforward=64", "policy.n_encoder_layers=1",
             "policy.chunk_size=4", "policy.n_action_steps=4"]
-STEPS, BATCH = 6, 2
+STEPS, BATCH = 8, 2
 SETS = [*TINY_ACT, "afp.lam=10", "log_every=1", "save_every=2"]
 
 
@@ -75,10 +75,13 @@ def test_sigkill_at_a_random_moment_then_sigterm_then_resume_is_bit_identical(to
     finetune(_cfg(toy_dataset, straight), progress=False)
 
     out = tmp_path / "run"
-    # 1. SIGKILL somewhere after the first checkpoint: inside a step, a log write or a checkpoint save.
+    # 1. SIGKILL somewhere after the first checkpoint: inside a step, a log write or a checkpoint save. The
+    #    moment is random but early enough (step 2-3 logged, then up to 0.5 s) that the resumed run below still
+    #    has steps left when SIGTERM reaches it, however loaded the machine is.
     proc = _cli(toy_dataset, out)
-    _wait(lambda: (out / "checkpoints" / "latest").exists(), proc)
-    time.sleep(rnd.uniform(0, 3.0))
+    target = rnd.randint(2, 3)
+    _wait(lambda: (out / "checkpoints" / "latest").exists() and max(_logged_steps(out), default=0) >= target, proc)
+    time.sleep(rnd.uniform(0, 0.5))
     assert proc.poll() is None, f"seed {seed}: run finished before the kill"
     proc.send_signal(signal.SIGKILL)
     proc.wait()
