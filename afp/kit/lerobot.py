@@ -332,6 +332,12 @@ def to_device(batch: Mapping[str, Any], device: torch.device | str) -> dict[str,
 EMPTY_CAMERA_MARK = ".empty_camera_"
 
 
+def config_flags(policy: nn.Module, *names: str) -> dict[str, bool]:
+    """``{name: bool(policy.config.<name>)}``: the training switches a ``describe()`` reports in ``extra``."""
+    cfg = unwrap_policy(policy).config
+    return {n: bool(getattr(cfg, n)) for n in names}
+
+
 class LeRobotAdapter(AdapterBase):
     """Protocol-v2 base for LeRobot policies; subclasses set ``name``/``policy_type`` and write the grid and capture.
 
@@ -359,6 +365,31 @@ class LeRobotAdapter(AdapterBase):
     def load_context(self, path: str) -> tuple[ContextManager[Any], Any]:
         """``(construction context, tiny state)`` for loading ``path`` (default: none)."""
         return contextlib.nullcontext(), None
+
+    def tiny_build_context(
+        self,
+        overrides: dict[str, Any],
+        spec_from: Callable[[Any], Any],
+        config_overrides: Callable[[Any], Mapping[str, Any]],
+        construction: Callable[[Any], ContextManager[Any]] | None = None,
+    ) -> tuple[dict[str, Any], ContextManager[Any], Any]:
+        """:meth:`build_context` for an adapter with an offline tiny build: pops the ``tiny`` option, turns it
+        into sizes (``spec_from``), and returns their config fields (the caller's overrides win), the
+        construction context (``construction(spec)``, none by default) and the sizes as the tiny state."""
+        option = overrides.pop("tiny", None)
+        if not option:
+            return overrides, contextlib.nullcontext(), None
+        spec = spec_from(option)
+        ctx = construction(spec) if construction is not None else contextlib.nullcontext()
+        return {**config_overrides(spec), **overrides}, ctx, spec
+
+    def tiny_load_context(
+        self, path: str, read_sizes: Callable[[str], Any], construction: Callable[[Any], ContextManager[Any]]
+    ) -> tuple[ContextManager[Any], Any]:
+        """:meth:`load_context` for a tiny build whose sizes are saved beside the checkpoint (``read_sizes``:
+        None for a real-size one, which loads without a construction context; a hub id has no sizes)."""
+        spec = read_sizes(path) if Path(path).is_dir() else None
+        return (construction(spec) if spec is not None else contextlib.nullcontext()), spec
 
     def checkpoint_key_map(self, policy: nn.Module) -> Callable[[list[str]], Iterable[tuple[str, str]]] | None:
         """How the policy's loader renames checkpoint tensors (None: names are the state_dict's)."""
@@ -424,6 +455,24 @@ class LeRobotAdapter(AdapterBase):
     def counted_layers(self, policy: nn.Module) -> list[int]:
         """Layer indices a-bar averages (subclasses: the layers whose attention is trained)."""
         raise NotImplementedError
+
+    def tokens_per_side(self, policy: nn.Module) -> int:
+        """Image tokens per side of each camera's square grid (subclasses with square grids write it)."""
+        raise NotImplementedError
+
+    def policy_facts(self, policy: nn.Module) -> dict[str, Any]:
+        """The :class:`AdapterInfo` fields that need a built policy, for an adapter with square per-camera grids:
+        ``tiny``, ``cameras``, ``tokens_per_camera``, ``trained_layers`` and ``trainable_parameters``."""
+        policy = unwrap_policy(policy)
+        side = self.tokens_per_side(policy)
+        cams = self.camera_keys(policy)
+        return {
+            "tiny": self.is_tiny(policy),
+            "cameras": cams,
+            "tokens_per_camera": {c: f"{side}x{side}" for c in cams},
+            "trained_layers": self.counted_layers(policy),
+            "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
+        }
 
     def select_layers(self, trained: list[int], what: str) -> list[int]:
         """``trained`` restricted to the adapter's ``layers`` option, with an error naming a layer not trained."""

@@ -71,6 +71,16 @@ def build_tiny_tokenizer(vocab_size: int = 384) -> Any:
     )
 
 
+def cached_tiny_tokenizer(prefix: str, vocab_size: int, root: str | Path | None = None) -> Path:
+    """``<root>/<prefix>-<hash of vocab_size>`` holding the tiny tokenizer, written on first use (default root:
+    :func:`tiny_cache_dir`); a stand-in for a hub tokenizer in offline tiny builds."""
+    root = Path(root) if root is not None else tiny_cache_dir()
+    folder = root / f"{prefix}-{spec_hash({'vocab': vocab_size})}"
+    if not (folder / "tokenizer.json").exists():
+        write_tiny_tokenizer(folder, vocab_size)
+    return folder
+
+
 def write_tiny_tokenizer(folder: str | Path, vocab_size: int = 384) -> Path:
     """Save the tiny tokenizer into ``folder`` (loadable with ``AutoTokenizer.from_pretrained``)."""
     folder = Path(folder)

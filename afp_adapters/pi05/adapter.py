@@ -19,8 +19,6 @@ pi0.5's own key fixes, shapes, a few values) with the model, for local folders a
 
 from __future__ import annotations
 
-import contextlib
-from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterable, Mapping
 
 import torch
@@ -33,16 +31,11 @@ from afp.kit import (
     TokenGrid,
     ViewGrid,
     recording,
-    requires_grad_any,
     unwrap_policy,
 )
-from afp.kit.lerobot import LeRobotAdapter
-from afp_adapters.pi05.capture import (
-    expert_layers_of,
-    paligemma_with_expert,
-    pi05_recorder,
-    vlm_layers,
-)
+from afp.kit.lerobot import LeRobotAdapter, config_flags
+from afp.kit.paligemma import centred_resolution_fit, siglip_tokens_per_side, trained_joint_layers
+from afp_adapters.pi05.capture import pi05_recorder
 
 
 class _Name(str):
@@ -64,23 +57,14 @@ class PI05Adapter(LeRobotAdapter):
     policy_type = "pi05"
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
-        tiny = overrides.pop("tiny", None)
-        if not tiny:
-            return overrides, contextlib.nullcontext(), None
-        from afp_adapters.pi05.tiny import (
-            tiny_pi05,
-            tiny_pi05_overrides,
-            tiny_spec_from,
-        )
+        from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides, tiny_spec_from
 
-        spec = tiny_spec_from(tiny)
-        return {**tiny_pi05_overrides(spec), **overrides}, tiny_pi05(spec), spec
+        return self.tiny_build_context(overrides, tiny_spec_from, tiny_pi05_overrides, tiny_pi05)
 
     def load_context(self, path: str) -> tuple[ContextManager[Any], Any]:
         from afp_adapters.pi05.tiny import load_tiny_sizes, tiny_pi05
 
-        spec = load_tiny_sizes(path) if Path(path).is_dir() else None
-        return (tiny_pi05(spec) if spec is not None else contextlib.nullcontext()), spec
+        return self.tiny_load_context(path, load_tiny_sizes, tiny_pi05)
 
     def checkpoint_key_map(self, policy: nn.Module) -> Callable[[list[str]], Iterable[tuple[str, str]]]:
         """pi0.5's loader renames tensors (``_fix_pytorch_state_dict_keys``, then a ``model.`` prefix): replay it."""
@@ -108,16 +92,10 @@ class PI05Adapter(LeRobotAdapter):
 
     # -- grid -------------------------------------------------------------------------------------------
     def image_fit(self, policy: nn.Module) -> ImageFit:
-        h, w = unwrap_policy(policy).config.image_resolution
-        return ImageFit(target_height=int(h), target_width=int(w), resize="keep_aspect", pad="centre")
+        return centred_resolution_fit(policy)
 
     def tokens_per_side(self, policy: nn.Module) -> int:
-        policy = unwrap_policy(policy)
-        vc = paligemma_with_expert(policy).paligemma.config.vision_config
-        size = int(policy.config.image_resolution[0])
-        if size % vc.patch_size:
-            raise ValueError(f"image_resolution {size} is not a multiple of the SigLIP patch size {vc.patch_size}")
-        return size // vc.patch_size
+        return siglip_tokens_per_side(policy)
 
     def token_grid(self, policy: nn.Module, batch: Mapping[str, Any]) -> TokenGrid:
         side = self.tokens_per_side(policy)
@@ -129,14 +107,7 @@ class PI05Adapter(LeRobotAdapter):
 
     # -- capture ----------------------------------------------------------------------------------------
     def counted_layers(self, policy: nn.Module) -> list[int]:
-        policy = unwrap_policy(policy)
-        trained = []
-        for i, (vl, el) in enumerate(zip(vlm_layers(policy), expert_layers_of(policy), strict=True)):
-            params = (list(el.self_attn.q_proj.parameters()) + list(el.self_attn.k_proj.parameters())
-                      + list(vl.self_attn.k_proj.parameters()))
-            if requires_grad_any(params):
-                trained.append(i)
-        return self.select_layers(trained, "action-row attention")
+        return self.select_layers(trained_joint_layers(policy), "action-row attention")
 
     def attention_capture(
         self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
@@ -158,21 +129,8 @@ class PI05Adapter(LeRobotAdapter):
         info: dict[str, Any] = {}
         extra: dict[str, Any] = {"tiny_option": "build_policy(meta, {'tiny': True}) or --set policy.tiny=true"}
         if policy is not None:
-            policy = unwrap_policy(policy)
-            side = self.tokens_per_side(policy)
-            cams = self.camera_keys(policy)
-            info = {
-                "tiny": self.is_tiny(policy),
-                "cameras": cams,
-                "tokens_per_camera": {c: f"{side}x{side}" for c in cams},
-                "trained_layers": self.counted_layers(policy),
-                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
-            }
-            extra.update({
-                "train_expert_only": bool(policy.config.train_expert_only),
-                "freeze_vision_encoder": bool(policy.config.freeze_vision_encoder),
-                "gradient_checkpointing": bool(policy.config.gradient_checkpointing),
-            })
+            info = self.policy_facts(policy)
+            extra.update(config_flags(policy, "train_expert_only", "freeze_vision_encoder", "gradient_checkpointing"))
         return AdapterInfo(
             name=self.name,
             policy_class="lerobot.policies.pi05.modeling_pi05.PI05Policy",

@@ -26,6 +26,9 @@ import torch
 from torch import nn
 
 from afp.kit import AttentionRecord
+from afp.kit.paligemma import expert_layers as expert_layers_of
+from afp.kit.paligemma import paligemma_with_expert as kit_paligemma_with_expert
+from afp.kit.paligemma import vlm_layers
 
 __all__ = ["paligemma_with_expert", "vlm_layers", "expert_layers_of", "pi05_recorder"]
 
@@ -34,18 +37,7 @@ _MARK = "_afp_pi05_capture"
 
 def paligemma_with_expert(policy: nn.Module) -> nn.Module:
     """The policy's ``PaliGemmaWithExpertModel`` (a clear error for anything else)."""
-    try:
-        return policy.model.paligemma_with_expert
-    except AttributeError as e:
-        raise TypeError(f"expected a lerobot PI05Policy, got {type(policy).__name__}") from e
-
-
-def vlm_layers(policy: nn.Module) -> list[nn.Module]:
-    return list(paligemma_with_expert(policy).paligemma.model.language_model.layers)
-
-
-def expert_layers_of(policy: nn.Module) -> list[nn.Module]:
-    return list(paligemma_with_expert(policy).gemma_expert.model.layers)
+    return kit_paligemma_with_expert(policy, "PI05Policy")
 
 
 def pi05_recorder(

@@ -36,7 +36,7 @@ from afp.kit import (
     requires_grad_any,
     unwrap_policy,
 )
-from afp.kit.lerobot import LeRobotAdapter
+from afp.kit.lerobot import LeRobotAdapter, config_flags
 from afp_adapters.smolvla.capture import (
     expert_layers,
     smolvla_recorder,
@@ -56,13 +56,9 @@ class SmolVLAAdapter(LeRobotAdapter):
     policy_type = "smolvla"
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
-        tiny = overrides.pop("tiny", None)
-        if not tiny:
-            return overrides, contextlib.nullcontext(), None
         from afp_adapters.smolvla.tiny import tiny_smolvla_overrides, tiny_spec_from
 
-        spec = tiny_spec_from(tiny)
-        return {**tiny_smolvla_overrides(spec), **overrides}, contextlib.nullcontext(), spec
+        return self.tiny_build_context(overrides, tiny_spec_from, tiny_smolvla_overrides)
 
     def load_context(self, path: str) -> tuple[ContextManager[Any], Any]:
         from afp_adapters.smolvla.tiny import tiny_spec_of
@@ -124,21 +120,9 @@ class SmolVLAAdapter(LeRobotAdapter):
         info: dict[str, Any] = {}
         extra: dict[str, Any] = {"tiny_option": "build_policy(meta, {'tiny': True}) or --set policy.tiny=true"}
         if policy is not None:
-            policy = unwrap_policy(policy)
-            side = self.tokens_per_side(policy)
-            cams = self.camera_keys(policy)
-            info = {
-                "tiny": self.is_tiny(policy),
-                "cameras": cams,
-                "tokens_per_camera": {c: f"{side}x{side}" for c in cams},
-                "trained_layers": self.counted_layers(policy),
-                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
-            }
-            extra.update({
-                "train_expert_only": bool(policy.config.train_expert_only),
-                "freeze_vision_encoder": bool(policy.config.freeze_vision_encoder),
-                "vlm_model_name": str(policy.config.vlm_model_name),
-            })
+            info = self.policy_facts(policy)
+            extra.update(config_flags(policy, "train_expert_only", "freeze_vision_encoder"))
+            extra["vlm_model_name"] = str(unwrap_policy(policy).config.vlm_model_name)
         return AdapterInfo(
             name=self.name,
             policy_class="lerobot.policies.smolvla.modeling_smolvla.SmolVLAPolicy",

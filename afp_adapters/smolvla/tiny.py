@@ -9,7 +9,6 @@ LeRobot alone as long as the folder exists (it is rebuilt identically on demand)
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import tempfile
@@ -17,6 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from afp.kit.tiny import read_spec, spec_from_option, write_spec
 from afp.kit.tiny_tokenizer import spec_hash, tiny_cache_dir, write_tiny_tokenizer
 
 #: Written into a tiny SmolVLM folder with its sizes, so a policy built on it is known to be a tiny build.
@@ -95,7 +95,7 @@ def _write(folder: Path, spec: TinySmolVLMSpec) -> None:
         image_seq_len=spec.tokens_per_side**2,
     )
     processor.save_pretrained(folder)
-    (folder / SIZES_FILE).write_text(json.dumps(asdict(spec), indent=2))
+    write_spec(folder / SIZES_FILE, spec)
 
 
 def tiny_smolvlm_dir(spec: TinySmolVLMSpec = TinySmolVLMSpec(), root: str | Path | None = None) -> Path:
@@ -104,7 +104,7 @@ def tiny_smolvlm_dir(spec: TinySmolVLMSpec = TinySmolVLMSpec(), root: str | Path
     folder = root / f"smolvlm-{spec_hash(asdict(spec))}"
     if (folder / "processor_config.json").exists() and (folder / "config.json").exists():
         if not (folder / SIZES_FILE).exists():  # written by an older afp: add the sizes
-            (folder / SIZES_FILE).write_text(json.dumps(asdict(spec), indent=2))
+            write_spec(folder / SIZES_FILE, spec)
         return folder
     root.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".smolvlm-", dir=root))
@@ -139,20 +139,9 @@ def tiny_smolvla_overrides(spec: TinySmolVLMSpec = TinySmolVLMSpec(), root: str 
 
 def tiny_spec_of(vlm_model_name: str | Path) -> TinySmolVLMSpec | None:
     """The tiny sizes behind a SmolVLA config's ``vlm_model_name``, or None for a real VLM (e.g. a hub id)."""
-    file = Path(vlm_model_name) / SIZES_FILE
-    if not file.is_file():
-        return None
-    return TinySmolVLMSpec(**json.loads(file.read_text()))
+    return read_spec(Path(vlm_model_name) / SIZES_FILE, TinySmolVLMSpec)
 
 
 def tiny_spec_from(options: Any) -> TinySmolVLMSpec:
     """``True`` -> default sizes; a mapping -> those fields overridden (``policy.tiny={text_layers: 2}``)."""
-    if options is True:
-        return TinySmolVLMSpec()
-    if isinstance(options, dict):
-        known = set(TinySmolVLMSpec.__dataclass_fields__)
-        bad = sorted(set(options) - known)
-        if bad:
-            raise ValueError(f"unknown tiny SmolVLM sizes {bad}; known: {sorted(known)}")
-        return TinySmolVLMSpec(**options)
-    raise ValueError(f"policy.tiny must be true or a mapping of sizes, got {options!r}")
+    return spec_from_option(TinySmolVLMSpec, options, "SmolVLM")

@@ -16,16 +16,15 @@ suffix's first token, whose row is not read.
 
 from __future__ import annotations
 
-import contextlib
 import re
-from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterable, Mapping
 
 from torch import nn
 
-from afp.kit import AdapterInfo, AttentionRecord, ImageFit, TokenGrid, ViewGrid, requires_grad_any, unwrap_policy
-from afp.kit.lerobot import LeRobotAdapter
-from afp_adapter_pi0.capture import capture_action_attention, expert_layers, paligemma_with_expert, vlm_layers
+from afp.kit import AdapterInfo, AttentionRecord, ImageFit, TokenGrid, ViewGrid, unwrap_policy
+from afp.kit.lerobot import LeRobotAdapter, config_flags
+from afp.kit.paligemma import centred_resolution_fit, siglip_tokens_per_side, trained_joint_layers
+from afp_adapter_pi0.capture import capture_action_attention
 from afp_adapter_pi0.tiny import TinyPI0Spec, config_overrides, read_sizes, save_sizes, tiny_pi0
 
 
@@ -46,15 +45,10 @@ class PI0Adapter(LeRobotAdapter):
 
     # -- construction (hooks of LeRobotAdapter) ---------------------------------------------------------
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
-        option = overrides.pop("tiny", None)
-        if not option:
-            return overrides, contextlib.nullcontext(), None
-        spec = TinyPI0Spec.from_option(option)
-        return {**config_overrides(spec), **overrides}, tiny_pi0(spec), spec
+        return self.tiny_build_context(overrides, TinyPI0Spec.from_option, config_overrides, tiny_pi0)
 
     def load_context(self, path: str) -> tuple[ContextManager[Any], Any]:
-        spec = read_sizes(path) if Path(path).is_dir() else None
-        return (tiny_pi0(spec) if spec is not None else contextlib.nullcontext()), spec
+        return self.tiny_load_context(path, read_sizes, tiny_pi0)
 
     def checkpoint_key_map(self, policy: nn.Module) -> Callable[[list[str]], Iterable[tuple[str, str]]]:
         """The renames ``PI0Policy.from_pretrained`` applies (openpi's ``time_mlp_*``, the ``model.`` prefix, the
@@ -81,16 +75,10 @@ class PI0Adapter(LeRobotAdapter):
 
     # -- token grid -----------------------------------------------------------------------------------
     def image_fit(self, policy: nn.Module) -> ImageFit:
-        h, w = unwrap_policy(policy).config.image_resolution
-        return ImageFit(target_height=int(h), target_width=int(w), resize="keep_aspect", pad="centre")
+        return centred_resolution_fit(policy)
 
     def tokens_per_side(self, policy: nn.Module) -> int:
-        policy = unwrap_policy(policy)
-        patch = int(paligemma_with_expert(policy).paligemma.config.vision_config.patch_size)
-        size = int(policy.config.image_resolution[0])
-        if size % patch:
-            raise ValueError(f"pi0 image_resolution {size} is not a multiple of the SigLIP patch size {patch}")
-        return size // patch
+        return siglip_tokens_per_side(policy, "pi0 image_resolution")
 
     def token_grid(self, policy: nn.Module, batch: Mapping[str, Any]) -> TokenGrid:
         side, fit = self.tokens_per_side(policy), self.image_fit(policy)
@@ -100,11 +88,7 @@ class PI0Adapter(LeRobotAdapter):
     # -- attention ------------------------------------------------------------------------------------
     def counted_layers(self, policy: nn.Module) -> list[int]:
         """Layers whose action-row attention is trained: the expert's q/k or the VLM's k projection learn."""
-        policy = unwrap_policy(policy)
-        trained = [i for i, (v, e) in enumerate(zip(vlm_layers(policy), expert_layers(policy), strict=True))
-                   if requires_grad_any([*e.self_attn.q_proj.parameters(), *e.self_attn.k_proj.parameters(),
-                                         *v.self_attn.k_proj.parameters()])]
-        return self.select_layers(trained, "action-row attention")
+        return self.select_layers(trained_joint_layers(policy), "action-row attention")
 
     def attention_capture(
         self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False
@@ -118,19 +102,13 @@ class PI0Adapter(LeRobotAdapter):
         loader, needs_afp = "lerobot.policies.pi0.modeling_pi0:PI0Policy.from_pretrained", False
         if policy is not None:
             policy = unwrap_policy(policy)
-            side = self.tokens_per_side(policy)
             if self.is_tiny(policy):  # a tiny checkpoint reloads at its saved sizes, through this plugin's code
                 loader, needs_afp = "afp_adapter_pi0.tiny:load_tiny", True
             found = {
-                "tiny": self.is_tiny(policy),
-                "trained_layers": self.counted_layers(policy),
-                "cameras": self.camera_keys(policy),
-                "tokens_per_camera": {k: f"{side}x{side}" for k in self.camera_keys(policy)},
-                "trainable_parameters": sum(p.numel() for _, p in self.trainable_parameters(policy)),
+                **self.policy_facts(policy),
                 "extra": {"chunk_size": int(policy.config.chunk_size),
-                          "train_expert_only": bool(policy.config.train_expert_only),
-                          "freeze_vision_encoder": bool(policy.config.freeze_vision_encoder),
-                          "gradient_checkpointing": bool(policy.config.gradient_checkpointing)},
+                          **config_flags(policy, "train_expert_only", "freeze_vision_encoder",
+                                         "gradient_checkpointing")},
             }
         return AdapterInfo(
             name=self.name,

@@ -39,21 +39,14 @@ from afp.kit import (
     patched_attributes,
     recording,
 )
+from afp.kit.paligemma import expert_layers, vlm_layers
+from afp.kit.paligemma import paligemma_with_expert as kit_paligemma_with_expert
+
+__all__ = ["capture_action_attention", "expert_layers", "paligemma_with_expert", "vlm_layers"]
 
 
 def paligemma_with_expert(policy: nn.Module) -> nn.Module:
-    try:
-        return policy.model.paligemma_with_expert
-    except AttributeError as e:
-        raise TypeError(f"expected a lerobot PI0Policy, got {type(policy).__name__}") from e
-
-
-def vlm_layers(policy: nn.Module) -> list[nn.Module]:
-    return list(paligemma_with_expert(policy).paligemma.model.language_model.layers)
-
-
-def expert_layers(policy: nn.Module) -> list[nn.Module]:
-    return list(paligemma_with_expert(policy).gemma_expert.model.layers)
+    return kit_paligemma_with_expert(policy, "PI0Policy")
 
 
 def capture_action_attention(
