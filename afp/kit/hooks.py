@@ -8,7 +8,7 @@ function) is ever patched, so other instances of the same policy class are untou
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Callable, Iterable, Iterator
+from typing import Any, Callable, ContextManager, Iterable, Iterator
 
 from torch import nn
 
@@ -16,29 +16,30 @@ __all__ = ["forward_pre_hooks", "forward_hooks", "patched_attributes"]
 
 
 @contextlib.contextmanager
-def forward_pre_hooks(modules: Iterable[nn.Module], hook: Callable[..., Any], *, with_kwargs: bool = True) -> Iterator[None]:
+def _registered(modules: Iterable[nn.Module], register: Callable[[nn.Module], Any]) -> Iterator[None]:
+    """``register(m)`` on every module (it returns a removable handle); every handle is removed on exit."""
+    handles = []
+    try:
+        for m in modules:
+            handles.append(register(m))
+        yield
+    finally:
+        for h in handles:
+            h.remove()
+
+
+def forward_pre_hooks(
+    modules: Iterable[nn.Module], hook: Callable[..., Any], *, with_kwargs: bool = True
+) -> ContextManager[None]:
     """Register ``hook`` as a forward pre-hook on every module for the block's duration."""
-    handles = []
-    try:
-        for m in modules:
-            handles.append(m.register_forward_pre_hook(hook, with_kwargs=with_kwargs))
-        yield
-    finally:
-        for h in handles:
-            h.remove()
+    return _registered(modules, lambda m: m.register_forward_pre_hook(hook, with_kwargs=with_kwargs))
 
 
-@contextlib.contextmanager
-def forward_hooks(modules: Iterable[nn.Module], hook: Callable[..., Any], *, with_kwargs: bool = False) -> Iterator[None]:
+def forward_hooks(
+    modules: Iterable[nn.Module], hook: Callable[..., Any], *, with_kwargs: bool = False
+) -> ContextManager[None]:
     """Register ``hook`` as a forward hook on every module for the block's duration."""
-    handles = []
-    try:
-        for m in modules:
-            handles.append(m.register_forward_hook(hook, with_kwargs=with_kwargs))
-        yield
-    finally:
-        for h in handles:
-            h.remove()
+    return _registered(modules, lambda m: m.register_forward_hook(hook, with_kwargs=with_kwargs))
 
 
 @contextlib.contextmanager
