@@ -150,24 +150,8 @@ def probe_attention_rows(
     """
     b, h, lq, d, hk, lk = _check_qk(q, k)
     device = q.device
-    rows = None if query_rows is None else _as_index(query_rows, "query_rows", device)
-    if rows is not None:
-        if rows.dim() not in (1, 2) or (rows.dim() == 2 and rows.shape[0] != b):
-            raise ValueError(f"query_rows must be [R] or [B={b}, R], got shape {tuple(rows.shape)}")
-        if rows.numel() == 0:
-            raise ValueError("query_rows is empty: select at least one query row")
-    if rows_already_selected:
-        q_sel = q
-        n_rows = lq
-        if rows is not None and rows.shape[-1] != n_rows:
-            raise ValueError(f"q holds {n_rows} selected rows but query_rows has {rows.shape[-1]}")
-    else:
-        if rows is None:
-            raise ValueError("query_rows is required unless rows_already_selected=True")
-        if int(rows.min()) < 0 or int(rows.max()) >= lq:
-            raise IndexError(f"query_rows must lie in [0, {lq}), got values in [{int(rows.min())}, {int(rows.max())}]")
-        q_sel = _gather_rows(q, rows, dim=2)
-        n_rows = rows.shape[-1]
+    q_sel, keep, bias = _select_rows_and_mask(q, k, query_rows, mask, rows_already_selected)
+    n_rows = q_sel.shape[2]
     scale = 1.0 / math.sqrt(d) if scale is None else float(scale)
 
     # Grouped-query attention without copying k: [B, Hk, G, R, d] x [B, Hk, Lk, d] -> [B, Hk, G, R, Lk].
@@ -176,18 +160,7 @@ def probe_attention_rows(
     scores = torch.einsum("bkgrd,bkld->bkgrl", qg, k.to(compute_dtype)) * scale
     scores = scores.reshape(b, h, n_rows, lk)
 
-    keep, bias = _keep_and_bias(mask)
     if keep is not None:
-        m_rows = keep.shape[-2] if keep.dim() >= 2 else 1
-        already = rows_already_selected and m_rows in (1, n_rows)
-        if already or (m_rows == n_rows and m_rows != lq):
-            sel, mask_lq = None, m_rows  # the mask already holds the selected rows (or one broadcast row)
-        else:
-            if rows is None:
-                raise ValueError("the mask has full query length; pass query_rows to select its rows")
-            sel, mask_lq = rows, (m_rows if rows_already_selected else lq)
-        keep = _mask_rows(keep, sel, b, h, mask_lq, lk, n_rows)
-        bias = None if bias is None else _mask_rows(bias, sel, b, h, mask_lq, lk, n_rows)
         keep = torch.broadcast_to(keep, scores.shape)
         if bias is not None:
             scores = scores + torch.where(keep, torch.broadcast_to(bias, scores.shape).to(compute_dtype), 0.0)
@@ -220,22 +193,13 @@ def probe_attention(
     kept). ``key_cols`` are key positions in the order the TokenGrid lists image tokens
     (``TokenGrid.key_indices()``). See the module docstring for mask and GQA conventions.
     """
-    cols = _as_index(key_cols, "key_cols", q.device)
-    if cols.dim() != 1 or cols.numel() == 0:
-        raise ValueError(f"key_cols must be a non-empty 1-D list of key positions, got shape {tuple(cols.shape)}")
-    lk = k.shape[-2] if k.dim() == 4 else -1
-    if k.dim() == 4 and (int(cols.min()) < 0 or int(cols.max()) >= lk):
-        raise IndexError(f"key_cols must lie in [0, {lk}), got values in [{int(cols.min())}, {int(cols.max())}]")
+    cols = _key_columns(key_cols, k.shape[-2] if k.dim() == 4 else None, q.device)
     probs, valid_rows = probe_attention_rows(
         q, k, query_rows, mask=mask, scale=scale, rows_already_selected=rows_already_selected,
         compute_dtype=compute_dtype,
     )
     img = probs.index_select(-1, cols)  # [B, H, R, N]
-    h = probs.shape[1]
-    weight = valid_rows.to(img.dtype)  # [B, R]
-    n_valid = weight.sum(dim=1).clamp(min=1.0)  # samples with no valid row end up all-zero
-    att = torch.einsum("bhrn,br->bn", img, weight) / (h * n_valid).unsqueeze(-1)
-    return ProbeResult(att, valid_rows)
+    return ProbeResult(_mean_over_valid_rows(img, valid_rows), valid_rows)
 
 
 def causal_row_mask(
@@ -294,16 +258,24 @@ def _select_rows_and_mask(
     q: torch.Tensor, k: torch.Tensor, query_rows: torch.Tensor | Sequence[int] | None, mask: torch.Tensor | None,
     rows_already_selected: bool,
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
-    """``(q rows [B, H, R, d], keep [B|1, H|1, R, Lk] bool or None, bias like keep or None)``, as the probe selects them."""
+    """``(q rows [B, H, R, d], keep [B|1, H|1, R, Lk] bool or None, bias like keep or None)``, as the probe selects them.
+
+    The one place query rows and mask rows are checked and selected, for the eager and the SDPA probe alike.
+    """
     b, h, lq, d, hk, lk = _check_qk(q, k)
     rows = None if query_rows is None else _as_index(query_rows, "query_rows", q.device)
+    if rows is not None:
+        if rows.dim() not in (1, 2) or (rows.dim() == 2 and rows.shape[0] != b):
+            raise ValueError(f"query_rows must be [R] or [B={b}, R], got shape {tuple(rows.shape)}")
+        if rows.numel() == 0:
+            raise ValueError("query_rows is empty: select at least one query row")
     if rows_already_selected:
         q_sel, n_rows = q, lq
+        if rows is not None and rows.shape[-1] != n_rows:
+            raise ValueError(f"q holds {n_rows} selected rows but query_rows has {rows.shape[-1]}")
     else:
         if rows is None:
             raise ValueError("query_rows is required unless rows_already_selected=True")
-        if rows.numel() == 0:
-            raise ValueError("query_rows is empty: select at least one query row")
         if int(rows.min()) < 0 or int(rows.max()) >= lq:
             raise IndexError(f"query_rows must lie in [0, {lq}), got values in [{int(rows.min())}, {int(rows.max())}]")
         q_sel, n_rows = _gather_rows(q, rows, dim=2), rows.shape[-1]
@@ -312,7 +284,7 @@ def _select_rows_and_mask(
         return q_sel, None, None
     m_rows = keep.shape[-2] if keep.dim() >= 2 else 1
     if (rows_already_selected and m_rows in (1, n_rows)) or (m_rows == n_rows and m_rows != lq):
-        sel, mask_lq = None, m_rows
+        sel, mask_lq = None, m_rows  # the mask already holds the selected rows (or one broadcast row)
     else:
         if rows is None:
             raise ValueError("the mask has full query length; pass query_rows to select its rows")
@@ -320,6 +292,24 @@ def _select_rows_and_mask(
     keep = _mask_rows(keep, sel, b, h, mask_lq, lk, n_rows)
     bias = None if bias is None else _mask_rows(bias, sel, b, h, mask_lq, lk, n_rows)
     return q_sel, keep, bias
+
+
+def _key_columns(key_cols: torch.Tensor | Sequence[int], lk: int | None, device: torch.device) -> torch.Tensor:
+    """``key_cols`` as a non-empty 1-D index tensor, inside ``[0, lk)`` where ``lk`` is known."""
+    cols = _as_index(key_cols, "key_cols", device)
+    if cols.dim() != 1 or cols.numel() == 0:
+        raise ValueError(f"key_cols must be a non-empty 1-D list of key positions, got shape {tuple(cols.shape)}")
+    if lk is not None and (int(cols.min()) < 0 or int(cols.max()) >= lk):
+        raise IndexError(f"key_cols must lie in [0, {lk}), got values in [{int(cols.min())}, {int(cols.max())}]")
+    return cols
+
+
+def _mean_over_valid_rows(img: torch.Tensor, valid_rows: torch.Tensor) -> torch.Tensor:
+    """``[B, H, R, N]`` image-key probabilities -> ``[B, N]``: mean over heads and valid rows (all-zero without any)."""
+    h = img.shape[1]
+    weight = valid_rows.to(img.dtype)  # [B, R]
+    n_valid = weight.sum(dim=1).clamp(min=1.0)  # samples with no valid row end up all-zero
+    return torch.einsum("bhrn,br->bn", img, weight) / (h * n_valid).unsqueeze(-1)
 
 
 def sdpa_probe_attention(
@@ -345,11 +335,7 @@ def sdpa_probe_attention(
     import torch.nn.functional as F
 
     b, h, _, d, hk, lk = _check_qk(q, k)
-    cols = _as_index(key_cols, "key_cols", q.device)
-    if cols.dim() != 1 or cols.numel() == 0:
-        raise ValueError(f"key_cols must be a non-empty 1-D list of key positions, got shape {tuple(cols.shape)}")
-    if int(cols.min()) < 0 or int(cols.max()) >= lk:
-        raise IndexError(f"key_cols must lie in [0, {lk}), got values in [{int(cols.min())}, {int(cols.max())}]")
+    cols = _key_columns(key_cols, lk, q.device)
     q_sel, keep, bias = _select_rows_and_mask(q, k, query_rows, mask, rows_already_selected)
     n_rows = q_sel.shape[2]
     attn_mask = None
@@ -377,7 +363,4 @@ def sdpa_probe_attention(
     img = torch.cat(parts, dim=-1).to(torch.float32)  # [B, H, R, N]
     if row_ok is not None:
         img = img * row_ok[..., None].to(img.dtype)
-    weight = valid_rows.to(img.dtype)
-    n_valid = weight.sum(dim=1).clamp(min=1.0)
-    att = torch.einsum("bhrn,br->bn", img, weight) / (h * n_valid).unsqueeze(-1)
-    return ProbeResult(att, valid_rows)
+    return ProbeResult(_mean_over_valid_rows(img, valid_rows), valid_rows)
