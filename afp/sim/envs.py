@@ -351,6 +351,38 @@ def coffee_machine_object(name: str = "coffee_machine"):
     )
 
 
+def close_coffee_lid_phases(env, first_index: int, retreat: str = "lid_retreat") -> list:
+    """Expert phases that push the coffee machine's open lid shut along its arc from behind, then back off.
+
+    Shared by every task with :func:`coffee_machine_object` (Coffee D1, Coffee Preparation D1): the targets
+    follow the lid's current angle, so a push that stalls is retried from ``first_index`` (the first of these
+    phases). ``retreat`` names the last phase.
+    """
+    from afp.sim.experts import CLOSE, Phase
+
+    h = COFFEE["holder"]
+    holder_top = h["floor_half_height"] + h["wall_half_height"]
+    _, ly, _ = COFFEE["lid_half"]
+    length = 2 * ly
+
+    def lid_point(s, lead: float, along: float, off: float) -> np.ndarray:
+        bid = s.model.body("coffee_machine_root").id
+        rot = s.data.xmat[bid].reshape(3, 3)
+        hinge = s.data.xpos[bid] + rot @ np.array([0.0, -ly, holder_top + 0.001])
+        phi = max(env.lid_angle - lead, -0.05)
+        direction = np.array([0.0, np.cos(phi), np.sin(phi)])
+        normal = np.array([0.0, -np.sin(phi), np.cos(phi)])  # the lid's top face
+        return hinge + rot @ (along * length * direction + off * normal)
+
+    return [
+        Phase("lid_behind", lambda s: lid_point(s, 0.0, 0.9, 0.05) + [0, 0, 0.03], CLOSE, tol=0.015, max_steps=80),
+        Phase("lid_touch", lambda s: lid_point(s, 0.0, 0.85, 0.018), CLOSE, tol=0.01, max_steps=50, speed=0.3),
+        Phase("lid_push", lambda s: lid_point(s, 0.35, 0.8, 0.012), CLOSE, tol=0.004, max_steps=120, speed=0.3,
+              verify=lambda s: env.lid_angle < 0.08, retry_from=first_index, done_when=lambda s: env.lid_angle < 0.03),
+        Phase(retreat, None, CLOSE, offset=(0.0, 0.0, 0.06), tol=0.02, max_steps=30),
+    ]  # fmt: skip
+
+
 @lru_cache(maxsize=None)
 def coffee_class() -> type:
     """Coffee: put the pod into the machine's holder and close the lid (our own primitive-built machine)."""

@@ -283,42 +283,15 @@ def _rising(held, goal, full_within: float = 0.12, slope: float = 0.5):
     return target
 
 
-def _close_lid(first_index: int, env) -> list:
-    """Push the open lid shut along its arc from behind (the Coffee task's motion, written for this station)."""
-    from afp.sim.envs import COFFEE
-    from afp.sim.experts import CLOSE, Phase
-
-    h = COFFEE["holder"]
-    holder_top = h["floor_half_height"] + h["wall_half_height"]
-    _, ly, _ = COFFEE["lid_half"]
-    length = 2 * ly
-
-    def lid_point(s, lead: float, along: float, off: float) -> np.ndarray:
-        bid = s.model.body("coffee_machine_root").id
-        rot = s.data.xmat[bid].reshape(3, 3)
-        hinge = s.data.xpos[bid] + rot @ np.array([0.0, -ly, holder_top + 0.001])
-        phi = max(env.lid_angle - lead, -0.05)
-        direction = np.array([0.0, np.cos(phi), np.sin(phi)])
-        normal = np.array([0.0, -np.sin(phi), np.cos(phi)])
-        return hinge + rot @ (along * length * direction + off * normal)
-
-    return [
-        Phase("lid_behind", lambda s: lid_point(s, 0.0, 0.9, 0.05) + [0, 0, 0.03], CLOSE, tol=0.015, max_steps=80),
-        Phase("lid_touch", lambda s: lid_point(s, 0.0, 0.85, 0.018), CLOSE, tol=0.01, max_steps=50, speed=0.3),
-        Phase("lid_push", lambda s: lid_point(s, 0.35, 0.8, 0.012), CLOSE, tol=0.004, max_steps=120, speed=0.3,
-              verify=lambda s: env.lid_angle < 0.08, retry_from=first_index, done_when=lambda s: env.lid_angle < 0.03),
-        Phase("lid_retreat", None, CLOSE, offset=(0.0, 0.0, 0.06), tol=0.02, max_steps=30),
-    ]  # fmt: skip
-
-
 def _expert(sim):
+    from afp.sim.envs import close_coffee_lid_phases
     from afp.sim.experts import PhaseMachine
     from afp.sim.props_drawer_mug import open_drawer_phases
 
     phases = _mug_to_tray(0)
     phases += open_drawer_phases(len(phases))
     phases += _pod_to_holder(len(phases))
-    phases += _close_lid(len(phases), sim.env)
+    phases += close_coffee_lid_phases(sim.env, len(phases))
     return PhaseMachine(phases)
 
 

@@ -165,36 +165,17 @@ def _three_piece_expert(sim):
 
 def _coffee_expert(sim):
     """Pod into the holder (fingers along x, away from the lid), then push the lid shut along its arc."""
-    from afp.sim.envs import COFFEE
-    from afp.sim.experts import CLOSE, Phase, PhaseMachine, nearest_symmetric_yaw, pick_and_place
+    from afp.sim.envs import COFFEE, close_coffee_lid_phases
+    from afp.sim.experts import PhaseMachine, nearest_symmetric_yaw, pick_and_place
 
-    env = sim.env
     h = COFFEE["holder"]
     holder_top = h["floor_half_height"] + h["wall_half_height"]
-    lx, ly, lz = COFFEE["lid_half"]
-    length = 2 * ly
     pod = lambda s: s.body_pos("pod_main")  # noqa: E731
     holder = lambda s: s.body_pos("coffee_machine_root")  # noqa: E731
     drop = lambda s: holder(s) + np.array([0.0, 0.0, holder_top + COFFEE["pod"][1] + 0.012])  # noqa: E731
     fingers_along_x = lambda s: nearest_symmetric_yaw(0.0 - (s.finger_axis_yaw - s.eef_yaw), s.eef_yaw, np.pi)  # noqa: E731
     phases = pick_and_place(pod, pod, drop, grasp_yaw=fingers_along_x, place_yaw=fingers_along_x, lift=0.10)
-
-    def lid_point(s, lead: float, along: float, off: float) -> np.ndarray:
-        rot = s.data.xmat[s.model.body("coffee_machine_root").id].reshape(3, 3)
-        hinge = holder(s) + rot @ np.array([0.0, -ly, holder_top + 0.001])
-        phi = max(env.lid_angle - lead, -0.05)
-        direction = np.array([0.0, np.cos(phi), np.sin(phi)])
-        normal = np.array([0.0, -np.sin(phi), np.cos(phi)])  # the lid's top face
-        return hinge + rot @ (along * length * direction + off * normal)
-
-    first = len(phases)
-    phases += [
-        Phase("lid_behind", lambda s: lid_point(s, 0.0, 0.9, 0.05) + [0, 0, 0.03], CLOSE, tol=0.015, max_steps=80),
-        Phase("lid_touch", lambda s: lid_point(s, 0.0, 0.85, 0.018), CLOSE, tol=0.01, max_steps=50, speed=0.3),
-        Phase("lid_push", lambda s: lid_point(s, 0.35, 0.8, 0.012), CLOSE, tol=0.004, max_steps=120, speed=0.3,
-              verify=lambda s: env.lid_angle < 0.08, retry_from=first, done_when=lambda s: env.lid_angle < 0.03),
-        Phase("retreat", None, CLOSE, offset=(0.0, 0.0, 0.06), tol=0.02, max_steps=30),
-    ]  # fmt: skip
+    phases += close_coffee_lid_phases(sim.env, len(phases), retreat="retreat")
     return PhaseMachine(phases)
 
 
