@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from vla_e2e import assert_pcgrad_run_learned, lerobot_action, run_finetune
+from vla_e2e import finetune_then_resume, lerobot_action
 from vla_fixtures import one_thread  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -14,10 +14,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def test_finetune_pi05_with_pcgrad_resumes_and_reloads(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    run_finetune("pi05", out, steps=10)
-    assert (out / "checkpoints").exists() and (out / "policy" / "model.safetensors").exists()
-    run_finetune("pi05", out, steps=20, resume=True)
-    assert_pcgrad_run_learned("pi05", out, steps=20)
+    finetune_then_resume("pi05", out, 10, 20)
     from afp_adapters.pi05.tiny import load_tiny_sizes, tiny_pi05
 
     with tiny_pi05(load_tiny_sizes(out / "policy")):  # tiny sizes only; loading is LeRobot's own

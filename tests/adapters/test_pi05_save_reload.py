@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from transformers.models.gemma import modeling_gemma
-from vla_fixtures import one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
+from vla_fixtures import one_thread, select_action_on_frame, toy_meta  # noqa: F401 (fixture)
 
 from afp_adapters.pi05.adapter import PI05Adapter
 from afp_adapters.pi05.tiny import SIZES_FILE, TinyPI05Spec, load_tiny_sizes, tiny_pi05
@@ -20,15 +20,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _act(policy: torch.nn.Module, pre, post) -> torch.Tensor:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    frame = LeRobotDataset("local/toy", root=toy_dataset(), video_backend="pyav")[4]
-    obs = {k: v for k, v in frame.items() if k.startswith("observation.") and "afp_mask" not in k}
-    obs["task"] = frame["task"]
-    policy.eval()
-    policy.reset()
-    torch.manual_seed(0)
-    return post(policy.select_action(pre(obs)))
+    return select_action_on_frame(policy, pre, post, 4)
 
 
 def test_saved_policy_reloads_with_lerobot_from_pretrained_and_acts_the_same(tmp_path: Path) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from vla_e2e import assert_pcgrad_run_learned, lerobot_action, read_log, run_finetune
+from vla_e2e import finetune_then_resume, lerobot_action, read_log, run_finetune
 from vla_fixtures import one_thread  # noqa: F401 (fixture)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -14,10 +14,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 def test_finetune_smolvla_with_pcgrad_resumes_and_reloads(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    run_finetune("smolvla", out, steps=15)
-    assert (out / "checkpoints").exists() and (out / "policy" / "model.safetensors").exists()
-    run_finetune("smolvla", out, steps=30, resume=True)
-    rows = assert_pcgrad_run_learned("smolvla", out, steps=30)
+    rows = finetune_then_resume("smolvla", out, 15, 30)
     policy, action = lerobot_action(out / "policy")
     assert type(policy).__name__ == "SmolVLAPolicy" and action.shape == (1, 2) and torch.isfinite(action).all()
     # Resume is exact. Checkpoints hold the trained weights only, so this also shows the frozen VLM comes

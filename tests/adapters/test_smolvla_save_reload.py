@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from vla_fixtures import ONE_THREAD_ENV, one_thread, toy_dataset, toy_meta  # noqa: F401 (fixture)
+from vla_fixtures import ONE_THREAD_ENV, one_thread, select_action_on_frame, toy_dataset, toy_meta  # noqa: F401 (fixture)
 
 from afp_adapters.smolvla.adapter import SmolVLAAdapter
 
@@ -42,16 +42,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _action_in_process(adapter: SmolVLAAdapter, policy: torch.nn.Module) -> list:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    pre, post = adapter.io.processors(policy)
-    frame = LeRobotDataset("local/toy", root=toy_dataset(), video_backend="pyav")[3]
-    obs = {k: v for k, v in frame.items() if k.startswith("observation.") and "afp_mask" not in k}
-    obs["task"] = frame["task"]
-    policy.eval()
-    policy.reset()
-    torch.manual_seed(0)
-    return post(policy.select_action(pre(obs))).tolist()
+    return select_action_on_frame(policy, *adapter.io.processors(policy), 3).tolist()
 
 
 def test_saved_policy_reloads_with_lerobot_alone_and_acts_the_same(tmp_path: Path) -> None:

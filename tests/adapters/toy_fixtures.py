@@ -11,7 +11,7 @@ import functools
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import pytest
 import torch
@@ -43,6 +43,27 @@ def raw_batch_for(seed: int, adapter: Any, policy: torch.nn.Module, indices: tup
     ds = MaskedLeRobotDataset(str(toy_dataset_for(seed)), cameras=adapter.camera_keys(policy),
                               delta_timestamps=adapter.delta_timestamps(policy, toy_meta_for(seed)), masks="feature")
     return default_collate([ds[i] for i in indices])
+
+
+class SeededToy:
+    """The toy dataset, its metadata and raw batches of one seed, as a test family's module-level helpers
+    (``toy_dataset, toy_meta, raw_batch = SeededToy(seed).helpers()``)."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = seed
+
+    def toy_dataset(self) -> Path:
+        return toy_dataset_for(self.seed)
+
+    def toy_meta(self) -> Any:
+        return toy_meta_for(self.seed)
+
+    def raw_batch(self, adapter: Any, policy: torch.nn.Module, indices: tuple[int, ...] = (0, 5, 9)) -> dict[str, Any]:
+        """A collated raw batch (images in [0, 1], masks, task strings) as the afp trainer builds it."""
+        return raw_batch_for(self.seed, adapter, policy, indices)
+
+    def helpers(self) -> tuple[Callable[[], Path], Callable[[], Any], Callable[..., dict[str, Any]]]:
+        return self.toy_dataset, self.toy_meta, self.raw_batch
 
 
 @pytest.fixture

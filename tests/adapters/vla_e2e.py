@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from typer.testing import CliRunner
-from vla_fixtures import toy_dataset
+from vla_fixtures import select_action_on_frame, toy_dataset
 
 # The tiny random-init policies' AFP gradient is ~1e-3 of the action gradient (measured: |g_act| ~ 10,
 # |g_afp| ~ 0.003-0.03), so lambda is set to balance the two for an overfit run that shows both falling.
@@ -28,6 +28,14 @@ def run_finetune(adapter: str, out: Path, steps: int, *, resume: bool = False, e
     result = CliRunner().invoke(app, args, catch_exceptions=False)
     assert result.exit_code == 0, result.output[-4000:]
     return result
+
+
+def finetune_then_resume(adapter: str, out: Path, first: int, total: int) -> list[dict[str, Any]]:
+    """``first`` steps, then ``--resume`` to ``total``: the saved files are there and the run learned."""
+    run_finetune(adapter, out, steps=first)
+    assert (out / "checkpoints").exists() and (out / "policy" / "model.safetensors").exists()
+    run_finetune(adapter, out, steps=total, resume=True)
+    return assert_pcgrad_run_learned(adapter, out, steps=total)
 
 
 def read_log(out: Path) -> list[dict[str, Any]]:
@@ -51,17 +59,10 @@ def assert_pcgrad_run_learned(label: str, out: Path, steps: int) -> list[dict[st
 
 def lerobot_action(policy_dir: Path, frame_index: int = 2) -> Any:
     """Reload with LeRobot's own calls and answer select_action on one dataset frame."""
-    import torch
     from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
     cfg = PreTrainedConfig.from_pretrained(str(policy_dir))
     policy = get_policy_class(cfg.type).from_pretrained(str(policy_dir), config=cfg)
     pre, post = make_pre_post_processors(cfg, pretrained_path=str(policy_dir))
-    frame = LeRobotDataset("local/toy", root=toy_dataset(), video_backend="pyav")[frame_index]
-    obs = {k: v for k, v in frame.items() if k.startswith("observation.") and "afp_mask" not in k}
-    obs["task"] = frame["task"]
-    policy.eval()
-    torch.manual_seed(0)
-    return policy, post(policy.select_action(pre(obs)))
+    return policy, select_action_on_frame(policy, pre, post, frame_index)

@@ -8,11 +8,10 @@ once into a temporary folder that is removed at exit.
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from typing import Any
 
 import torch
-from toy_fixtures import one_thread, raw_batch_for, toy_dataset_for, toy_meta_for  # noqa: F401 (fixture)
+from toy_fixtures import SeededToy, one_thread  # noqa: F401 (fixture)
 
 CAMERAS = ("observation.images.top", "observation.images.wrist")
 
@@ -20,17 +19,21 @@ CAMERAS = ("observation.images.top", "observation.images.wrist")
 SEED = 3
 
 
-def toy_dataset() -> Path:
-    return toy_dataset_for(SEED)
+toy_dataset, toy_meta, raw_batch = SeededToy(SEED).helpers()
 
 
-def toy_meta() -> Any:
-    return toy_meta_for(SEED)
+def select_action_on_frame(policy: torch.nn.Module, pre: Any, post: Any, frame_index: int) -> torch.Tensor:
+    """LeRobot's own inference on one toy-dataset frame: ``post(select_action(pre(obs)))`` from a reset policy
+    under seed 0 (afp's mask features are not policy inputs)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-
-def raw_batch(adapter: Any, policy: torch.nn.Module, indices: tuple[int, ...] = (0, 5, 9)) -> dict[str, Any]:
-    """A collated raw batch (images in [0, 1], masks, task strings) as the afp trainer builds it."""
-    return raw_batch_for(SEED, adapter, policy, indices)
+    frame = LeRobotDataset("local/toy", root=toy_dataset(), video_backend="pyav")[frame_index]
+    obs = {k: v for k, v in frame.items() if k.startswith("observation.") and "afp_mask" not in k}
+    obs["task"] = frame["task"]
+    policy.eval()
+    policy.reset()
+    torch.manual_seed(0)
+    return post(policy.select_action(pre(obs)))
 
 
 def masks_of(raw: dict[str, Any], cameras: list[str]) -> dict[str, torch.Tensor]:
