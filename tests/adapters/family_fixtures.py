@@ -7,26 +7,36 @@ process into a temporary folder that is removed at exit.
 
 from __future__ import annotations
 
-from pathlib import Path
+import importlib
 from typing import Any
 
+import pytest
 import torch
-from toy_fixtures import one_thread, raw_batch_for, toy_dataset_for, toy_meta_for  # noqa: F401 (fixture)
+from toy_fixtures import SeededToy, one_thread  # noqa: F401 (fixture)
 
 SEED = 5
 
 
-def toy_dataset() -> Path:
-    return toy_dataset_for(SEED)
+toy_dataset, toy_meta, raw_batch = SeededToy(SEED).helpers()
 
 
-def toy_meta() -> Any:
-    return toy_meta_for(SEED)
+def tiny_adapter_fixtures(adapter_class: str) -> tuple[Any, Any]:
+    """Module-scoped ``adapter`` and ``policy`` fixtures for a test module: ``adapter_class`` (``module:Class``,
+    imported when first used) and its tiny build on the toy dataset.
 
+    Use as ``adapter, policy = tiny_adapter_fixtures("afp_adapters.motus.adapter:MotusAdapter")``.
+    """
 
-def raw_batch(adapter: Any, policy: torch.nn.Module, indices: tuple[int, ...] = (0, 5, 9)) -> dict[str, Any]:
-    """A collated raw batch (images in [0, 1], masks, task strings) as the afp trainer builds it."""
-    return raw_batch_for(SEED, adapter, policy, indices)
+    @pytest.fixture(scope="module")
+    def adapter() -> Any:
+        module, name = adapter_class.split(":")
+        return getattr(importlib.import_module(module), name)()
+
+    @pytest.fixture(scope="module")
+    def policy(adapter: Any) -> torch.nn.Module:
+        return adapter.build_policy(toy_meta(), {"tiny": True})
+
+    return adapter, policy
 
 
 def evaluate(adapter: Any, policy: torch.nn.Module, seeds: tuple[int, ...] = (0, 1, 2, 3),

@@ -7,23 +7,14 @@ import math
 
 import pytest
 import torch
-from family_fixtures import evaluate, one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
+from family_fixtures import evaluate, one_thread, raw_batch, tiny_adapter_fixtures, toy_dataset, toy_meta  # noqa: F401 - fixture
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def adapter():
-    from afp_adapters.fastwam.adapter import FastWAMAdapter
-
-    return FastWAMAdapter()
-
-
-@pytest.fixture(scope="module")
-def policy(adapter):
-    return adapter.build_policy(toy_meta(), {"tiny": True})
+adapter, policy = tiny_adapter_fixtures("afp_adapters.fastwam.adapter:FastWAMAdapter")
 
 
 @pytest.fixture(scope="module")
@@ -143,12 +134,6 @@ def test_finetune_cli_losses_fall_and_policy_reloads(adapter, tmp_path):
     assert trained_sd.keys() == fresh_sd.keys()
     assert any(not torch.equal(trained_sd[k], fresh_sd[k]) for k in trained_sd)
 
-
-def test_adapter_is_listed():
-    from afp.plugins import get_spec
-
-    spec = get_spec("fastwam")
-    assert spec.status == "ok" and spec.extra == "lerobot"
 
 
 def test_describe_says_tiny_and_which_loader(adapter, policy):

@@ -8,7 +8,7 @@ import types
 
 import pytest
 import torch
-from family_fixtures import evaluate, one_thread, raw_batch, toy_dataset, toy_meta  # noqa: F401 - fixture
+from family_fixtures import evaluate, one_thread, raw_batch, tiny_adapter_fixtures, toy_dataset, toy_meta  # noqa: F401 - fixture
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 
@@ -16,16 +16,7 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 CAMS3 = ["observation.images.head", "observation.images.left_wrist", "observation.images.right_wrist"]
 
 
-@pytest.fixture(scope="module")
-def adapter():
-    from afp_adapters.motus.adapter import MotusAdapter
-
-    return MotusAdapter()
-
-
-@pytest.fixture(scope="module")
-def policy(adapter):
-    return adapter.build_policy(toy_meta(), {"tiny": True})
+adapter, policy = tiny_adapter_fixtures("afp_adapters.motus.adapter:MotusAdapter")
 
 
 def _meta3():
@@ -149,12 +140,6 @@ def test_finetune_cli_losses_fall_and_policy_reloads(adapter, tmp_path):
     lb = adapter.forward(again, batch)
     assert torch.equal(la.action_loss, lb.action_loss)
 
-
-def test_adapter_is_listed():
-    from afp.plugins import get_spec
-
-    spec = get_spec("motus")
-    assert spec.status == "ok" and spec.extra == "motus"
 
 
 def test_describe_says_tiny_and_the_packed_layout(adapter, policy):

@@ -4,23 +4,14 @@ from __future__ import annotations
 
 import pytest
 import torch
-from family_fixtures import one_thread, raw_batch, toy_meta  # noqa: F401 - fixture
+from family_fixtures import one_thread, raw_batch, tiny_adapter_fixtures, toy_meta  # noqa: F401 - fixture
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
-@pytest.fixture(scope="module")
-def adapter():
-    from afp_adapters.openvla.adapter import OpenVLAAdapter
-
-    return OpenVLAAdapter()
-
-
-@pytest.fixture(scope="module")
-def policy(adapter):
-    return adapter.build_policy(toy_meta(), {"tiny": True})
+adapter, policy = tiny_adapter_fixtures("afp_adapters.openvla.adapter:OpenVLAAdapter")
 
 
 @pytest.fixture(scope="module")
@@ -184,9 +175,3 @@ def test_bad_input_names_what_is_missing(adapter, policy):
     with pytest.raises(UserError, match=r"--pretrained.*policy\.tiny=true"):
         adapter.build_policy(toy_meta(), {})
 
-
-def test_adapter_is_listed():
-    from afp.plugins import get_spec
-
-    spec = get_spec("openvla")
-    assert spec.status == "ok" and spec.extra == "openvla"

@@ -66,6 +66,12 @@ def test_list_shows_builtin_act_and_the_third_party_pi0_example_with_their_distr
     assert pi0["extra"] == "lerobot" and "pi0" in pi0["description"]
 
 
+@pytest.mark.parametrize(("name", "extra"), [("openvla", "openvla"), ("fastwam", "lerobot"), ("motus", "motus")])
+def test_builtin_adapter_is_listed_with_its_extra(name: str, extra: str) -> None:
+    spec = plugins.get_spec(name)
+    assert spec.status == "ok" and spec.extra == extra
+
+
 def test_broken_plugins_are_listed_as_failed_and_do_not_break_others(bad_plugins):
     rows = _list_json(bad_plugins)
     by = {r["name"]: r for r in rows}
