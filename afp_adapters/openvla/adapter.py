@@ -332,7 +332,7 @@ class OpenVLAAdapter(AdapterBase):
         source = Path(s.base_path) if s.base_path else None
         record = OpenVLASettings(**asdict(s))
         if s.merge_lora:
-            merged = self._merged_copy(policy)
+            merged = self._copy_without_lora(policy, "merge_and_unload")
             checkpoint.save_native(merged, out, source=source, norm_stats=stats)
             record.base_path = None
             for stale in ("adapter_model.safetensors", "adapter_config.json"):
@@ -340,7 +340,7 @@ class OpenVLAAdapter(AdapterBase):
         else:
             if source is None:  # built here: the base goes along, so the folder is complete
                 base_dir = out / "base"
-                checkpoint.save_native(self._base_copy(policy), base_dir)
+                checkpoint.save_native(self._copy_without_lora(policy, "unload"), base_dir)
                 proc.tokenizer.save_pretrained(base_dir)
                 self._write_preprocessor(proc, base_dir)
                 record.base_path = "base"
@@ -374,28 +374,18 @@ class OpenVLAAdapter(AdapterBase):
         }, indent=2))
 
     @staticmethod
-    def _merged_copy(policy: nn.Module) -> nn.Module:
-        """The base model with LoRA merged in, as a separate module (the training policy is left as it is)."""
+    def _copy_without_lora(policy: nn.Module, peft_call: str) -> nn.Module:
+        """The base model as a separate module (the training policy is left as it is): ``"merge_and_unload"``
+        with LoRA merged in, ``"unload"`` without it (PEFT keeps each wrapped layer's original under
+        ``base_layer``). A policy without LoRA is copied as it is."""
         import copy
 
         peft_model = unwrap_policy(policy)
-        if not hasattr(peft_model, "merge_and_unload"):
+        if not hasattr(peft_model, peft_call):
             return copy.deepcopy(model_of(policy))
-        merged = copy.deepcopy(peft_model).merge_and_unload()
-        merged.checkpoint_fields = fields_of(model_of(policy))
-        return merged
-
-    @staticmethod
-    def _base_copy(policy: nn.Module) -> nn.Module:
-        """The base model without LoRA (PEFT keeps each wrapped layer's original under ``base_layer``)."""
-        import copy
-
-        peft_model = unwrap_policy(policy)
-        if not hasattr(peft_model, "unload"):
-            return copy.deepcopy(model_of(policy))
-        base = copy.deepcopy(peft_model).unload()
-        base.checkpoint_fields = fields_of(model_of(policy))
-        return base
+        copied = getattr(copy.deepcopy(peft_model), peft_call)()
+        copied.checkpoint_fields = fields_of(model_of(policy))
+        return copied
 
     def describe(self, policy: nn.Module | None = None) -> AdapterInfo:
         info: dict[str, Any] = {}
