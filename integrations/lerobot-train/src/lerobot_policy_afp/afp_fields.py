@@ -74,3 +74,13 @@ def afp_forward(policy: Any, adapter_name: str, parent_forward: Any, batch: dict
     info["action_loss"] = float(torch.as_tensor(loss).detach().mean())
     info.update(gl.info())
     return loss + cfg.afp_lam * gl.loss, info
+
+
+class AFPForward:
+    """The training forward both plugin policies share: put it before the LeRobot policy in the bases
+    (``class PI05AFPPolicy(AFPForward, PI05Policy)``) and name the afp adapter in ``afp_adapter``."""
+
+    afp_adapter: str = ""  # the afp adapter that reads the policy's attention
+
+    def forward(self, batch: dict[str, Any], *args: Any, **kwargs: Any) -> Any:
+        return afp_forward(self, self.afp_adapter, super().forward, batch, *args, **kwargs)

@@ -2,18 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 from lerobot.policies.pi05.modeling_pi05 import PI05Policy
 
-from lerobot_policy_afp.afp_fields import afp_forward
+from lerobot_policy_afp.afp_fields import AFPForward
 from lerobot_policy_afp.configuration_pi05_afp import PI05AFPConfig
 
 
-class PI05AFPPolicy(PI05Policy):
+class PI05AFPPolicy(AFPForward, PI05Policy):
     config_class = PI05AFPConfig
     name = "pi05_afp"
     afp_adapter = "pi05"  # the afp adapter that reads its attention
-
-    def forward(self, batch: dict[str, Any], *args: Any, **kwargs: Any) -> Any:
-        return afp_forward(self, self.afp_adapter, super().forward, batch, *args, **kwargs)
