@@ -426,8 +426,16 @@ class LeRobotAdapter(AdapterBase):
         self.tiny_states.set(policy, tiny)
         return policy
 
+    def save_tiny_state(self, path: str, tiny: Any) -> None:
+        """Write a tiny build's sizes beside its saved checkpoint (default: nothing; where the sizes are not
+        recoverable from LeRobot's own files, write them so :meth:`load_context` can rebuild at that size)."""
+
     def save_policy(self, policy: nn.Module, path: str) -> None:
+        """LeRobot's native layout (config, weights, processors); a tiny build also gets :meth:`save_tiny_state`."""
         self.io.save(unwrap_policy(policy), path)
+        tiny = self.tiny_state(policy)
+        if tiny is not None:
+            self.save_tiny_state(path, tiny)
 
     # -- structure ------------------------------------------------------------------------------------
     def camera_keys(self, policy: nn.Module) -> list[str]:

@@ -76,13 +76,10 @@ class PI05Adapter(LeRobotAdapter):
 
         return pairs
 
-    def save_policy(self, policy: nn.Module, path: str) -> None:
-        super().save_policy(policy, path)
-        spec = self.tiny_state(policy)
-        if spec is not None:
-            from afp_adapters.pi05.tiny import save_tiny_sizes
+    def save_tiny_state(self, path: str, tiny: Any) -> None:
+        from afp_adapters.pi05.tiny import save_tiny_sizes
 
-            save_tiny_sizes(path, spec)
+        save_tiny_sizes(path, tiny)
 
     def loader_of(self, policy: nn.Module | None) -> dict[str, Any]:
         """LeRobot's own loader; a tiny build's sizes are fixed in lerobot's code, so it needs afp's."""

@@ -66,12 +66,9 @@ class PI0Adapter(LeRobotAdapter):
 
         return pairs
 
-    def save_policy(self, policy: nn.Module, path: str) -> None:
-        """LeRobot's native layout (config, weights, processors); a tiny build also writes its sizes."""
-        super().save_policy(policy, path)
-        spec = self.tiny_state(policy)
-        if spec is not None:
-            save_sizes(path, spec)
+    def save_tiny_state(self, path: str, tiny: Any) -> None:
+        """A tiny build's sizes, beside LeRobot's native layout (config, weights, processors)."""
+        save_sizes(path, tiny)
 
     # -- token grid -----------------------------------------------------------------------------------
     def image_fit(self, policy: nn.Module) -> ImageFit:
