@@ -84,19 +84,17 @@ class AfpTyper(typer.Typer):
         super().__init__(**kwargs)
 
     def command(self, *args: Any, **kwargs: Any) -> Callable[[F], F]:
-        register = super().command(*args, **kwargs)
-
-        def decorator(func: F) -> F:
-            register(handle_user_errors(func))
-            return func
-
-        return decorator
+        return _registering_handled(super().command(*args, **kwargs))
 
     def callback(self, *args: Any, **kwargs: Any) -> Callable[[F], F]:
-        register = super().callback(*args, **kwargs)
+        return _registering_handled(super().callback(*args, **kwargs))
 
-        def decorator(func: F) -> F:
-            register(handle_user_errors(func))
-            return func
 
-        return decorator
+def _registering_handled(register: Callable[[F], Any]) -> Callable[[F], F]:
+    """A decorator that hands typer ``handle_user_errors(func)`` and gives back ``func`` itself (as typer's do)."""
+
+    def decorator(func: F) -> F:
+        register(handle_user_errors(func))
+        return func
+
+    return decorator
