@@ -124,6 +124,20 @@ def atomic_write_with(path: Path | str, write: Callable[[Path], None]) -> None:
         fsync_dir(path.parent)
 
 
+@contextlib.contextmanager
+def replacing_dir(tmp: Path, final: Path) -> Iterator[Path]:
+    """Fill the folder ``tmp`` inside the block; then it replaces ``final`` with one rename (an old ``final``
+    is removed first). On any error ``tmp`` is deleted and ``final`` is left as it was."""
+    try:
+        yield tmp
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     def write(tmp: Path) -> None:
         with open(tmp, "wb") as f:

@@ -30,7 +30,15 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from afp.atomic import atomic_write_text, fsync_dir, fsync_tree, remove_stale_temps, sha256_file, storage_errors
+from afp.atomic import (
+    atomic_write_text,
+    fsync_dir,
+    fsync_tree,
+    remove_stale_temps,
+    replacing_dir,
+    sha256_file,
+    storage_errors,
+)
 from afp.errors import UserError
 
 FORMAT = "afp-checkpoint"
@@ -151,7 +159,7 @@ def save_checkpoint(
         ckpt_root.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir()
-        try:
+        with replacing_dir(tmp, final):
             save_file({n: p.detach().cpu().contiguous() for n, p in named_params}, str(tmp / FILES[0]))
             opt_t, opt_meta = _optimizer_tensors(optimizer)
             save_file(opt_t, str(tmp / FILES[1]))
@@ -171,12 +179,6 @@ def save_checkpoint(
             }
             (tmp / "state.json").write_text(json.dumps(state, default=str))
             fsync_tree(tmp)
-            if final.exists():
-                shutil.rmtree(final)
-            os.replace(tmp, final)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         fsync_dir(ckpt_root)
         atomic_write_text(ckpt_root / "latest", final.name)
     dirs = _step_dirs(ckpt_root)

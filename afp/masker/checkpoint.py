@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from afp.atomic import replacing_dir
 from afp.errors import UserError
 from afp.masker.config import MaskerConfig
 
@@ -84,7 +84,7 @@ def save_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, config
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=f".{final.name}."))
-    try:
+    with replacing_dir(tmp, final):
         state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
         save_file(state, str(tmp / MODEL_FILE), metadata={"format": FORMAT, "version": str(VERSION)})
         meta = {"format": FORMAT, "version": VERSION, "model": config.model_dump(), **(extra or {})}
@@ -102,12 +102,6 @@ def save_checkpoint(path: str | os.PathLike[str], model: torch.nn.Module, config
             tmeta = {"param_groups": _jsonable(optimizer.state_dict()["param_groups"]), "scalars": scalars,
                      **_jsonable(trainer_state or {})}
             (tmp / TRAINER_META).write_text(json.dumps(tmeta))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return final
 
 
