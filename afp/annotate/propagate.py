@@ -26,7 +26,7 @@ from typing import Callable, Mapping, Protocol, Sequence
 
 import numpy as np
 
-from afp.annotate.segment import Point, Segmenter, SegmenterError, _local_checkpoint
+from afp.annotate.segment import Point, Segmenter, SegmenterError, _local_checkpoint, load_local_model
 from afp.errors import UserError
 
 FrameReader = Callable[[int], np.ndarray]
@@ -303,19 +303,8 @@ class Sam2VideoPropagator:
             path = _local_checkpoint(checkpoint, "sam2-video")
         except SegmenterError as e:
             raise PropagationError(str(e)) from e
-        from afp.extras import require_package
-
-        require_package("transformers", "masker")
-        import torch
-        from transformers import Sam2VideoModel, Sam2VideoProcessor
-
-        try:
-            self.model = Sam2VideoModel.from_pretrained(str(path), local_files_only=True).eval()
-            self.processor = Sam2VideoProcessor.from_pretrained(str(path), local_files_only=True)
-        except (OSError, ValueError) as e:
-            raise PropagationError(f"could not load SAM 2 video from {path}: {e}") from e
-        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.model.to(self.device)
+        self.model, self.processor, self.device = load_local_model(
+            path, "Sam2VideoModel", "Sam2VideoProcessor", device, PropagationError, "SAM 2 video")
         self.checkpoint = str(path)
 
     def propagate(self, read_frame: FrameReader, n_frames: int, keys: Mapping[int, KeyFrame],

@@ -16,7 +16,7 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, Sequence
+from typing import Any, Protocol, Sequence
 
 import numpy as np
 
@@ -264,6 +264,26 @@ class GrabCutSegmenter:
         return np.clip(alpha, 0.0, 1.0).astype(np.float32)
 
 
+def load_local_model(path: Path, model_class: str, processor_class: str, device: str | None,
+                     error: type[Exception], what: str) -> tuple[Any, Any, str]:
+    """``(model in eval mode on the device, processor, device)``: the ``transformers`` classes named, loaded
+    from a local folder only (device default: CUDA where available); a load failure raises ``error``."""
+    from afp.extras import require_package
+
+    require_package("transformers", "masker")
+    import torch
+    import transformers
+
+    try:
+        model = getattr(transformers, model_class).from_pretrained(str(path), local_files_only=True).eval()
+        processor = getattr(transformers, processor_class).from_pretrained(str(path), local_files_only=True)
+    except (OSError, ValueError) as e:
+        raise error(f"could not load {what} from {path}: {e}") from e
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    model.to(device)
+    return model, processor, device
+
+
 def _local_checkpoint(path: str | os.PathLike[str] | None, what: str) -> Path:
     if not path:
         raise SegmenterError(
@@ -285,19 +305,8 @@ class Sam2Segmenter:
 
     def __init__(self, checkpoint: str | os.PathLike[str] | None, *, device: str | None = None) -> None:
         path = _local_checkpoint(checkpoint, "sam2")
-        from afp.extras import require_package
-
-        require_package("transformers", "masker")
-        import torch
-        from transformers import Sam2Model, Sam2Processor
-
-        try:
-            self.model = Sam2Model.from_pretrained(str(path), local_files_only=True).eval()
-            self.processor = Sam2Processor.from_pretrained(str(path), local_files_only=True)
-        except (OSError, ValueError) as e:
-            raise SegmenterError(f"could not load SAM 2 from {path}: {e}") from e
-        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.model.to(self.device)
+        self.model, self.processor, self.device = load_local_model(
+            path, "Sam2Model", "Sam2Processor", device, SegmenterError, "SAM 2")
         self.checkpoint = str(path)
 
     def segment(self, image: np.ndarray, points: Sequence[Point], prior: np.ndarray | None = None,
