@@ -148,20 +148,18 @@ class Session:
             self._autosave_doc()
 
     def undo(self) -> bool:
-        with self.lock:
-            if not self.undo_stack:
-                return False
-            self.redo_stack.append(json.dumps(self.doc))
-            self.doc = json.loads(self.undo_stack.pop())
-            self._autosave_doc()
-            return True
+        return self._step_history(self.undo_stack, self.redo_stack)
 
     def redo(self) -> bool:
+        return self._step_history(self.redo_stack, self.undo_stack)
+
+    def _step_history(self, take: list[str], keep: list[str]) -> bool:
+        """Undo or redo: the document on top of ``take`` becomes current, the current one goes onto ``keep``."""
         with self.lock:
-            if not self.redo_stack:
+            if not take:
                 return False
-            self.undo_stack.append(json.dumps(self.doc))
-            self.doc = json.loads(self.redo_stack.pop())
+            keep.append(json.dumps(self.doc))
+            self.doc = json.loads(take.pop())
             self._autosave_doc()
             return True
 
