@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Callable, Iterable
+
 import numpy as np
 
-from afp.sim.masks import geom_relevance_lut, hard_mask, soft_mask
+from afp.sim.masks import geom_relevance_lut, geoms_with_prefixes, hard_mask, soft_mask
 from afp.sim.render import SceneRenderer
 
 
@@ -27,3 +29,13 @@ def erode(mask: np.ndarray, r: int = 1) -> np.ndarray:
         for dx in range(-r, r + 1):
             out &= np.roll(np.roll(mask, dy, 0), dx, 1)
     return out
+
+
+def assert_prefixes_marked(model, geom: np.ndarray, mask: np.ndarray, prefixes: Iterable[str], *, min_pixels: int,
+                           stat: Callable[[np.ndarray], float], above: float) -> None:
+    """Each prefix's geoms cover at least ``min_pixels`` pixels of the view and ``stat`` of the mask on them
+    (``np.median``, ``np.mean``) exceeds ``above``."""
+    for prefix in prefixes:
+        seen = np.isin(geom, geoms_with_prefixes(model, (prefix,)))
+        assert seen.sum() >= min_pixels, f"{prefix} not visible in the agent view"
+        assert stat(mask[seen]) > above, f"{prefix} pixels not marked relevant"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sim_views import render_view
+from sim_views import assert_prefixes_marked, render_view
 
 from afp.sim.envs import COFFEE
 from afp.sim.episode import make_env, run_expert
@@ -78,10 +78,8 @@ def test_mask_covers_the_task_objects(env):
     env.afp_reset(0, "ood")
     model = env.sim.model._model
     geom, mask = render_view(env, task)
-    for prefix in ("coffee_machine_", "cabinet_housing", "mug_"):
-        seen = np.isin(geom, geoms_with_prefixes(model, (prefix,)))
-        assert seen.sum() > 4, f"{prefix} not visible in the agent view"
-        assert np.median(mask[seen]) > 0.9
+    assert_prefixes_marked(model, geom, mask, ("coffee_machine_", "cabinet_housing", "mug_"), min_pixels=5,
+                           stat=np.median, above=0.9)
     pod = geoms_with_prefixes(model, ("pod_",))
     lut = geom_relevance_lut(model, task.mask_prefixes)
     assert len(pod) and lut[pod + 1].min() == 1.0  # hidden in the closed drawer at reset, relevant all the same

@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 import pytest
-from sim_views import erode, render_view
+from sim_views import assert_prefixes_marked, erode, render_view
 
 from afp.sim.episode import make_env, run_expert
 from afp.sim.masks import ROBOT_PREFIXES, geoms_with_prefixes
@@ -112,11 +112,7 @@ def test_mask_covers_task_objects(kitchen):
     env.afp_reset(0, "ood")
     model = env.sim.model._model
     geom, m = render_view(env, task, size=SIZE)
-    for prefix in task.relevant_prefixes:
-        ids = geoms_with_prefixes(model, (prefix,))
-        seen = np.isin(geom, ids)
-        assert seen.sum() >= 2, f"{prefix} not visible from the agent view"
-        assert m[seen].mean() > 0.7, f"{prefix} pixels not marked relevant"
+    assert_prefixes_marked(model, geom, m, task.relevant_prefixes, min_pixels=2, stat=np.mean, above=0.7)
     task_px = erode(np.isin(geom, geoms_with_prefixes(model, task.relevant_prefixes)))
     assert task_px.any() and m[task_px].min() > 0.5
     robot = erode(np.isin(geom, geoms_with_prefixes(model, ROBOT_PREFIXES)))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from sim_views import render_view
+from sim_views import assert_prefixes_marked, render_view
 
 from afp.sim.episode import make_env, run_expert
 from afp.sim.experts import Sim
@@ -98,11 +98,8 @@ def test_mask_covers_cabinet_and_mug_not_distractors(env):
     env.afp_reset(0, "ood")
     model = env.sim.model._model
     geom, mask = render_view(env, task)
-    for prefix in ("cabinet_housing", "cabinet_drawer", "mug_"):
-        ids = geoms_with_prefixes(model, (prefix,))
-        seen = np.isin(geom, ids)
-        assert seen.sum() > 4, f"{prefix} not visible in the agent view"
-        assert np.median(mask[seen]) > 0.9
+    assert_prefixes_marked(model, geom, mask, ("cabinet_housing", "cabinet_drawer", "mug_"), min_pixels=5,
+                           stat=np.median, above=0.9)
     distractors = np.isin(geom, geoms_with_prefixes(model, (DISTRACTOR_PREFIX,)))
     assert distractors.any() and np.median(mask[distractors]) < 0.1
     # the drawer's keep-out box is never drawn

@@ -7,11 +7,10 @@ import sys
 
 import numpy as np
 import pytest
-from sim_views import render_view
+from sim_views import assert_prefixes_marked, render_view
 
 from afp.sim.episode import make_env, run_expert
 from afp.sim.experts import wrap
-from afp.sim.masks import geoms_with_prefixes
 from afp.sim.task_threading import (
     MAX_OFFSET,
     MAX_WRIST_TURN,
@@ -124,10 +123,6 @@ def test_mask_covers_needle_and_tripod(env):
     env.afp_reset(0, "id")
     model = env.sim.model._model
     geom, mask = render_view(env, task, size=SIZE)
-    for prefix in task.relevant_prefixes:
-        ids = geoms_with_prefixes(model, (prefix,))
-        visible = np.isin(geom, ids)
-        assert visible.sum() >= 3, f"{prefix} not visible in the agent view"
-        assert mask[visible].mean() > 0.7, prefix
+    assert_prefixes_marked(model, geom, mask, task.relevant_prefixes, min_pixels=3, stat=np.mean, above=0.7)
     table = geom == model.geom("table_visual").id
     assert table.any() and mask[table].mean() < 0.2
