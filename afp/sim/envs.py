@@ -135,6 +135,16 @@ def uniform_sampler(name: str, objects: Sequence, x_range, y_range, reference_po
     )
 
 
+def place_uniformly(env, objects: list, x_range: list[float], y_range: list[float]) -> None:
+    """Give ``env`` a placement initializer over ``objects``: one passed to the env is reset and gets them,
+    otherwise a :func:`uniform_sampler` over ``x_range`` x ``y_range`` around the table centre."""
+    if env.placement_initializer is not None:
+        env.placement_initializer.reset()
+        env.placement_initializer.add_objects(objects)
+    else:
+        env.placement_initializer = uniform_sampler("ObjectSampler", objects, x_range, y_range, env.table_offset)
+
+
 def robot_on_table(env):
     """Load the robot, put its base at the table's edge and return the table arena.
 
@@ -204,11 +214,7 @@ def stack_three_class() -> type:
                 material = CustomMaterial(texture=texture, tex_name=f"{name}_tex", mat_name=f"{name}_mat", tex_attrib=tex, mat_attrib=mat)
                 cubes.append(BoxObject(name=name, size_min=[half] * 3, size_max=[half] * 3, rgba=rgba, material=material))
             self.cubeA, self.cubeB, self.cubeC = cubes
-            if self.placement_initializer is not None:
-                self.placement_initializer.reset()
-                self.placement_initializer.add_objects(cubes)
-            else:
-                self.placement_initializer = uniform_sampler("ObjectSampler", cubes, [-0.10, 0.10], [-0.10, 0.10], self.table_offset)
+            place_uniformly(self, cubes, [-0.10, 0.10], [-0.10, 0.10])
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=cubes)
 
         def _setup_references(self) -> None:
@@ -285,11 +291,7 @@ def three_piece_assembly_class() -> type:
             h = ASSEMBLY["piece2_half"]
             self.piece2 = BoxObject(name="piece2", size_min=list(h), size_max=list(h), rgba=[0.2, 0.5, 0.9, 1], density=300.0)
             objects = [self.base, self.piece1, self.piece2]
-            if self.placement_initializer is not None:
-                self.placement_initializer.reset()
-                self.placement_initializer.add_objects(objects)
-            else:
-                self.placement_initializer = uniform_sampler("ObjectSampler", objects, [-0.12, 0.12], [-0.14, 0.14], self.table_offset)
+            place_uniformly(self, objects, [-0.12, 0.12], [-0.14, 0.14])
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=objects)
 
         def _setup_references(self) -> None:
