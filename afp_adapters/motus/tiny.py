@@ -125,14 +125,18 @@ def _ffn(dim: int, mult: int = 2) -> nn.Sequential:
 # --------------------------------------------------------------------------------------------------
 # Video expert (Wan2.2 DiT)
 # --------------------------------------------------------------------------------------------------
-class WanSelfAttention(nn.Module):
-    """Wan self-attention with Motus's trimodal MoT forward over ``[video | action | und]``."""
+class WanAttentionProjections(nn.Module):
+    """What Wan's self- and cross-attention share: q/k/v/o projections and RMS norms on q and k."""
 
     def __init__(self, dim: int, num_heads: int) -> None:
         super().__init__()
         self.num_heads, self.head_dim = num_heads, dim // num_heads
         self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
         self.norm_q, self.norm_k = RMSNorm(dim), RMSNorm(dim)
+
+
+class WanSelfAttention(WanAttentionProjections):
+    """Wan self-attention with Motus's trimodal MoT forward over ``[video | action | und]``."""
 
     def forward(self, x: torch.Tensor, seq_lens: torch.Tensor, grid_sizes: torch.Tensor, freqs: torch.Tensor,
                 action_q: torch.Tensor | None = None, action_k: torch.Tensor | None = None,
@@ -161,13 +165,7 @@ class WanSelfAttention(nn.Module):
         return y, action_out, und_out
 
 
-class WanCrossAttention(nn.Module):
-    def __init__(self, dim: int, num_heads: int) -> None:
-        super().__init__()
-        self.num_heads, self.head_dim = num_heads, dim // num_heads
-        self.q, self.k, self.v, self.o = (nn.Linear(dim, dim) for _ in range(4))
-        self.norm_q, self.norm_k = RMSNorm(dim), RMSNorm(dim)
-
+class WanCrossAttention(WanAttentionProjections):
     def forward(self, x: torch.Tensor, context: torch.Tensor, context_lens: Any = None) -> torch.Tensor:
         b, n, d = x.shape[0], self.num_heads, self.head_dim
         q = self.norm_q(self.q(x)).view(b, -1, n, d).transpose(1, 2)
