@@ -11,7 +11,9 @@ An adapter imports from here and from :mod:`afp.protocol`, nothing else of afp (
 - hooks and instance patches that never outlive their block (:func:`forward_pre_hooks`, :func:`forward_hooks`,
   :func:`patched_attributes`); per-policy state (:class:`PolicyStates`) and :func:`unwrap_policy`;
 - :func:`named_trainable`, :func:`require_package` (optional dependencies with an install hint);
-- tiny builds: :class:`TinyCase`, :func:`toy_case`; LeRobot policy I/O lives in :mod:`afp.kit.lerobot`.
+- tiny builds: :class:`TinyCase`, :func:`toy_case`; size specs from ``policy.tiny`` and the sizes file in
+  :mod:`afp.kit.tiny`; LeRobot policy I/O lives in :mod:`afp.kit.lerobot`, and what LeRobot's
+  PaliGemma-with-expert policies (pi0, pi0.5) share in :mod:`afp.kit.paligemma`.
 """
 
 from __future__ import annotations
