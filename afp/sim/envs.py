@@ -135,6 +135,16 @@ def uniform_sampler(name: str, objects: Sequence, x_range, y_range, reference_po
     )
 
 
+def place_uniformly(env, objects: list, x_range: list[float], y_range: list[float]) -> None:
+    """Give ``env`` a placement initializer over ``objects``: one passed to the env is reset and gets them,
+    otherwise a :func:`uniform_sampler` over ``x_range`` x ``y_range`` around the table centre."""
+    if env.placement_initializer is not None:
+        env.placement_initializer.reset()
+        env.placement_initializer.add_objects(objects)
+    else:
+        env.placement_initializer = uniform_sampler("ObjectSampler", objects, x_range, y_range, env.table_offset)
+
+
 def robot_on_table(env):
     """Load the robot, put its base at the table's edge and return the table arena.
 
@@ -204,11 +214,7 @@ def stack_three_class() -> type:
                 material = CustomMaterial(texture=texture, tex_name=f"{name}_tex", mat_name=f"{name}_mat", tex_attrib=tex, mat_attrib=mat)
                 cubes.append(BoxObject(name=name, size_min=[half] * 3, size_max=[half] * 3, rgba=rgba, material=material))
             self.cubeA, self.cubeB, self.cubeC = cubes
-            if self.placement_initializer is not None:
-                self.placement_initializer.reset()
-                self.placement_initializer.add_objects(cubes)
-            else:
-                self.placement_initializer = uniform_sampler("ObjectSampler", cubes, [-0.10, 0.10], [-0.10, 0.10], self.table_offset)
+            place_uniformly(self, cubes, [-0.10, 0.10], [-0.10, 0.10])
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=cubes)
 
         def _setup_references(self) -> None:
@@ -285,11 +291,7 @@ def three_piece_assembly_class() -> type:
             h = ASSEMBLY["piece2_half"]
             self.piece2 = BoxObject(name="piece2", size_min=list(h), size_max=list(h), rgba=[0.2, 0.5, 0.9, 1], density=300.0)
             objects = [self.base, self.piece1, self.piece2]
-            if self.placement_initializer is not None:
-                self.placement_initializer.reset()
-                self.placement_initializer.add_objects(objects)
-            else:
-                self.placement_initializer = uniform_sampler("ObjectSampler", objects, [-0.12, 0.12], [-0.14, 0.14], self.table_offset)
+            place_uniformly(self, objects, [-0.12, 0.12], [-0.14, 0.14])
             self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=objects)
 
         def _setup_references(self) -> None:
@@ -349,6 +351,38 @@ def coffee_machine_object(name: str = "coffee_machine"):
         object_parents=[None, None, None],
         body_joints={lid.root_body: [hinge]},
     )
+
+
+def close_coffee_lid_phases(env, first_index: int, retreat: str = "lid_retreat") -> list:
+    """Expert phases that push the coffee machine's open lid shut along its arc from behind, then back off.
+
+    Shared by every task with :func:`coffee_machine_object` (Coffee D1, Coffee Preparation D1): the targets
+    follow the lid's current angle, so a push that stalls is retried from ``first_index`` (the first of these
+    phases). ``retreat`` names the last phase.
+    """
+    from afp.sim.experts import CLOSE, Phase
+
+    h = COFFEE["holder"]
+    holder_top = h["floor_half_height"] + h["wall_half_height"]
+    _, ly, _ = COFFEE["lid_half"]
+    length = 2 * ly
+
+    def lid_point(s, lead: float, along: float, off: float) -> np.ndarray:
+        bid = s.model.body("coffee_machine_root").id
+        rot = s.data.xmat[bid].reshape(3, 3)
+        hinge = s.data.xpos[bid] + rot @ np.array([0.0, -ly, holder_top + 0.001])
+        phi = max(env.lid_angle - lead, -0.05)
+        direction = np.array([0.0, np.cos(phi), np.sin(phi)])
+        normal = np.array([0.0, -np.sin(phi), np.cos(phi)])  # the lid's top face
+        return hinge + rot @ (along * length * direction + off * normal)
+
+    return [
+        Phase("lid_behind", lambda s: lid_point(s, 0.0, 0.9, 0.05) + [0, 0, 0.03], CLOSE, tol=0.015, max_steps=80),
+        Phase("lid_touch", lambda s: lid_point(s, 0.0, 0.85, 0.018), CLOSE, tol=0.01, max_steps=50, speed=0.3),
+        Phase("lid_push", lambda s: lid_point(s, 0.35, 0.8, 0.012), CLOSE, tol=0.004, max_steps=120, speed=0.3,
+              verify=lambda s: env.lid_angle < 0.08, retry_from=first_index, done_when=lambda s: env.lid_angle < 0.03),
+        Phase(retreat, None, CLOSE, offset=(0.0, 0.0, 0.06), tol=0.02, max_steps=30),
+    ]  # fmt: skip
 
 
 @lru_cache(maxsize=None)
