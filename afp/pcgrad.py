@@ -15,7 +15,8 @@ other execution strategies can reuse them:
 - :func:`combine` - accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` in fresh storage.
 
 (A caller that can get the Gramian another way can also skip :func:`combine` and run one backward of
-``c_act * L_act + c_afp * L_afp``, which has the same gradient.)
+``c_act * L_act + c_afp * L_afp``, which has the same gradient.) :class:`PCGradSchedule` is the
+approximate K-step option built that way: exact coefficients every K steps, one weighted backward between.
 
 The result is *accumulated* into ``p.grad`` exactly like ``backward()``: unused parameters keep
 ``p.grad is None``, and the gradients autograd hands back are never modified in place (autograd may return
@@ -205,37 +206,41 @@ def _all_reduce_mean(params: Sequence[torch.Tensor], grads: Grads) -> Grads:
     return out
 
 
-def afp_backward(
-    action_loss: torch.Tensor,
-    afp_loss: torch.Tensor | GroundingLoss,
-    params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.Parameter]],
-    lam: float,
-    mode: Mode = "pcgrad",
-) -> PCGradStats:
-    """Backward of ``L_act + lam * L_AFP`` with one-sided PCGrad (``mode="pcgrad"``) or plain weighting.
-
-    ``mode="weighted"`` runs a single backward of the weighted sum (the cheap option); ``"pcgrad"``
-    needs the two gradients separately (two backward passes through the shared graph). One device sync
-    per call: the losses' finiteness and the Gramian come back to the host together. Non-finite losses or
-    gradients raise :class:`FloatingPointError` and leave ``p.grad`` untouched.
-    """
+def _validate(action_loss: torch.Tensor, afp_loss: torch.Tensor | GroundingLoss, lam: float,
+              mode: str) -> tuple[torch.Tensor, float]:
     if isinstance(afp_loss, GroundingLoss):
         afp_loss = afp_loss.loss
     if mode not in ("pcgrad", "weighted"):
         raise ValueError(f"mode must be 'pcgrad' or 'weighted', got {mode!r}")
     if not math.isfinite(float(lam)) or lam < 0:
         raise ValueError(f"lam must be a finite number >= 0, got {lam}")
-    lam = float(lam)
     if action_loss.dim() != 0 or afp_loss.dim() != 0:
         raise ValueError("action_loss and afp_loss must be scalars")
-    ps = _params(params)
-    losses = torch.stack([action_loss.detach().to(torch.float64),
-                          afp_loss.detach().to(action_loss.device, torch.float64)])
-    if mode == "weighted" and not _distributed():
-        _check_losses(losses.tolist())  # the one sync
-        total = action_loss + lam * afp_loss if afp_loss.requires_grad else action_loss
-        total.backward(inputs=ps)
-        return PCGradStats(float("nan"), False, float("nan"), float("nan"), float("nan"))
+    return afp_loss, float(lam)
+
+
+def _loss_pair(action_loss: torch.Tensor, afp_loss: torch.Tensor) -> torch.Tensor:
+    return torch.stack([action_loss.detach().to(torch.float64),
+                        afp_loss.detach().to(action_loss.device, torch.float64)])
+
+
+def _weighted_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor],
+                       c_act: float, c_afp: float) -> None:
+    """ONE backward of ``c_act * L_act + c_afp * L_afp`` (under torch.distributed: averaged over ranks)."""
+    _check_losses(_loss_pair(action_loss, afp_loss).tolist())  # the one sync
+    act = action_loss if c_act == 1.0 else c_act * action_loss  # weighted mode: the plain sum, no extra node
+    total = act + c_afp * afp_loss if afp_loss.requires_grad else act
+    if not _distributed():
+        total.backward(inputs=list(ps))
+        return
+    g = _all_reduce_mean(ps, take_grads(total, ps, retain_graph=False))
+    combine(ps, g, [None] * len(ps), 1.0, 0.0, consume=True)
+
+
+def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor], lam: float,
+                    mode: Mode) -> tuple[PCGradStats, float]:
+    """The two-gradient step; also returns the projection ratio ``g_act . g_afp / |g_act|^2`` (0 if none)."""
+    losses = _loss_pair(action_loss, afp_loss)
     g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
     g_afp = take_grads(afp_loss, ps, retain_graph=False)
     if _distributed():
@@ -251,8 +256,97 @@ def afp_backward(
     combine(ps, g_act, g_afp, c_act, c_afp, consume=True)
     denom = math.sqrt(gram.act_act * gram.afp_afp)
     cosine = gram.act_afp / denom if denom > 0 else 0.0
-    return PCGradStats(cosine, mode == "pcgrad" and is_conflict(gram), math.sqrt(gram.act_act),
-                       math.sqrt(gram.afp_afp), gram.act_afp)
+    projected = mode == "pcgrad" and is_conflict(gram)
+    ratio = gram.act_afp / gram.act_act if projected else 0.0
+    return PCGradStats(cosine, projected, math.sqrt(gram.act_act), math.sqrt(gram.afp_afp), gram.act_afp), ratio
+
+
+def afp_backward(
+    action_loss: torch.Tensor,
+    afp_loss: torch.Tensor | GroundingLoss,
+    params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.Parameter]],
+    lam: float,
+    mode: Mode = "pcgrad",
+) -> PCGradStats:
+    """Backward of ``L_act + lam * L_AFP`` with one-sided PCGrad (``mode="pcgrad"``) or plain weighting.
+
+    ``mode="weighted"`` runs a single backward of the weighted sum (the cheap option); ``"pcgrad"``
+    needs the two gradients separately (two backward passes through the shared graph). One device sync
+    per call: the losses' finiteness and the Gramian come back to the host together. Non-finite losses or
+    gradients raise :class:`FloatingPointError` and leave ``p.grad`` untouched.
+    """
+    afp_loss, lam = _validate(action_loss, afp_loss, lam, mode)
+    ps = _params(params)
+    if mode == "weighted" and not _distributed():
+        _weighted_backward(action_loss, afp_loss, ps, 1.0, lam)
+        return PCGradStats(float("nan"), False, float("nan"), float("nan"), float("nan"))
+    return _exact_backward(action_loss, afp_loss, ps, lam, mode)[0]
+
+
+class PCGradSchedule:
+    """APPROXIMATE PCGrad: the exact two-gradient step every ``every`` calls, one weighted backward between.
+
+    Exact PCGrad needs two backward passes (``forward + 2 backward``); this option trades exactness for
+    about ``forward + (1 + 1/K) backward``. On an exact step (the first call, then every ``every``-th) it
+    runs :func:`afp_backward` and stores the projection ratio ``r = g_act . g_afp / |g_act|^2`` (0 when the
+    gradients did not conflict). Every other call runs ONE backward of
+    ``(1 - lam * r) * L_act + lam * L_afp``: the last exact step's coefficients (``lam`` is taken from the
+    call, so a lam schedule still applies). Between exact steps nothing checks that the AFP gradient still
+    does not oppose the action gradient -- that is the approximation. ``every=1`` is exact PCGrad.
+
+    Under ``torch.distributed`` the exact steps decide on the global batch (as :func:`afp_backward`), so
+    every rank holds the same ratio; the weighted steps average their one gradient across ranks.
+    The returned stats of a weighted step carry NaN norms/cosine and ``projected`` of the stored decision;
+    :attr:`last_exact` says which kind of step ran.
+    """
+
+    def __init__(self, every: int) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an integer >= 1 (1 = exact PCGrad every step), got {every!r}")
+        self.every = every
+        self.calls = 0
+        self.ratio: float | None = None  # from the last exact step
+        self.projected = False
+        self.last_exact = False
+
+    def coefficients(self, lam: float) -> tuple[float, float]:
+        """``(c_act, c_afp)`` the next weighted step would use (after at least one exact step)."""
+        if self.ratio is None:
+            raise RuntimeError("no exact PCGrad step has run yet, so there are no coefficients to reuse")
+        return 1.0 - float(lam) * self.ratio, float(lam)
+
+    def backward(
+        self,
+        action_loss: torch.Tensor,
+        afp_loss: torch.Tensor | GroundingLoss,
+        params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.Parameter]],
+        lam: float,
+    ) -> PCGradStats:
+        """Accumulate this step's gradient into ``p.grad`` (exact or weighted, see the class docstring)."""
+        afp_loss, lam = _validate(action_loss, afp_loss, lam, "pcgrad")
+        ps = _params(params)
+        exact = self.ratio is None or self.calls % self.every == 0
+        if exact:
+            stats, ratio = _exact_backward(action_loss, afp_loss, ps, lam, "pcgrad")
+            self.ratio, self.projected = ratio, stats.projected
+        else:
+            c_act, c_afp = self.coefficients(lam)
+            _weighted_backward(action_loss, afp_loss, ps, c_act, c_afp)
+            nan = float("nan")
+            stats = PCGradStats(nan, self.projected, nan, nan, nan)
+        self.calls += 1
+        self.last_exact = exact
+        return stats
+
+    def state_dict(self) -> dict[str, float | int | bool | None]:
+        """For checkpoints: a resumed run keeps its place in the K-step cycle and the stored ratio."""
+        return {"every": self.every, "calls": self.calls, "ratio": self.ratio, "projected": self.projected}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("every") != self.every:
+            raise ValueError(f"the saved schedule ran every={state.get('every')}, this one every={self.every}; "
+                             "resume with the same every or start a fresh schedule")
+        self.calls, self.ratio, self.projected = int(state["calls"]), state["ratio"], bool(state["projected"])
 
 
 def _check_losses(values: Sequence[float]) -> None:
