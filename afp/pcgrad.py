@@ -241,6 +241,8 @@ def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Seque
                     mode: Mode) -> tuple[PCGradStats, float]:
     """The two-gradient step; also returns the projection ratio ``g_act . g_afp / |g_act|^2`` (0 if none)."""
     losses = _loss_pair(action_loss, afp_loss)
+    if (not _distributed() and action_loss.requires_grad and all(p.grad is None for p in ps)):
+        return _exact_backward_into_grad(action_loss, afp_loss, ps, lam, mode, losses)
     g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
     g_afp = take_grads(afp_loss, ps, retain_graph=False)
     if _distributed():
@@ -254,11 +256,62 @@ def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Seque
                                  "refusing to apply them")
     c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
     combine(ps, g_act, g_afp, c_act, c_afp, consume=True)
+    return _stats(gram, mode)
+
+
+def _stats(gram: Gram, mode: Mode) -> tuple[PCGradStats, float]:
     denom = math.sqrt(gram.act_act * gram.afp_afp)
     cosine = gram.act_afp / denom if denom > 0 else 0.0
     projected = mode == "pcgrad" and is_conflict(gram)
     ratio = gram.act_afp / gram.act_act if projected else 0.0
     return PCGradStats(cosine, projected, math.sqrt(gram.act_act), math.sqrt(gram.afp_afp), gram.act_afp), ratio
+
+
+def _exact_backward_into_grad(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor],
+                              lam: float, mode: Mode, losses: torch.Tensor) -> tuple[PCGradStats, float]:
+    """The two-pass step when every ``p.grad`` is None (the usual ``zero_grad(set_to_none=True)`` loop).
+
+    The action gradient goes straight into ``p.grad`` with ``backward()`` (autograd's AccumulateGrad adopts
+    its own buffer or copies it, so ``p.grad`` is ours to modify, as optimisers and clipping do) and the
+    combination is done in place: ``p.grad = c_act * p.grad + c_afp * g_afp``. That saves allocating and
+    writing a third full gradient (the out-of-place :func:`combine`), which showed up in ACT's profile.
+    Same arithmetic as the general path; on non-finite values ``p.grad`` is reset to None (as it was).
+    """
+    action_loss.backward(inputs=list(ps), retain_graph=afp_loss.requires_grad)
+    g_act: Grads = [p.grad for p in ps]
+    g_afp = take_grads(afp_loss, ps, retain_graph=False)
+    gram_t = gramian(g_act, g_afp)
+    host = torch.cat([losses, gram_t.to(losses.device)]).tolist()  # the one sync
+    gram = Gram(*host[2:])
+    if not all(math.isfinite(v) for v in host):
+        for p in ps:
+            p.grad = None  # leave p.grad as it was before the call
+        _check_losses(host[:2])
+        raise FloatingPointError(f"the gradients are not finite (|g_act|^2={gram.act_act}, |g_afp|^2={gram.afp_afp}); "
+                                 "refusing to apply them")
+    c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
+    # In place only for float32/float64: on the CPU, in-place and out-of-place foreach multiplication of
+    # bf16/fp16 round the scalar differently, so low-precision blocks take combine's out-of-place ops.
+    low = [i for i, a in enumerate(g_act) if a is not None and a.dtype not in (torch.float32, torch.float64)]
+    if low:
+        lows = set(low)
+        for p in (ps[i] for i in low):
+            p.grad = None
+        combine([ps[i] for i in low], [g_act[i] for i in low], [g_afp[i] for i in low], c_act, c_afp)
+        g_act = [None if i in lows else a for i, a in enumerate(g_act)]
+        g_afp = [None if i in lows else f for i, f in enumerate(g_afp)]
+    both = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is not None]
+    only_act = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is None]
+    only_afp = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is None and f is not None]
+    if c_act != 1.0 and (both or only_act):
+        torch._foreach_mul_([g_act[i] for i in both + only_act], c_act)  # type: ignore[misc]
+    if both:
+        torch._foreach_add_([g_act[i] for i in both], [g_afp[i].to(g_act[i].dtype) for i in both],  # type: ignore[misc, union-attr]
+                            alpha=c_afp)
+    if only_afp:
+        for i, g in zip(only_afp, torch._foreach_mul([g_afp[i] for i in only_afp], c_afp)):  # type: ignore[misc]
+            ps[i].grad = g.to(ps[i].dtype)
+    return _stats(gram, mode)
 
 
 def afp_backward(

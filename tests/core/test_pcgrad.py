@@ -296,3 +296,19 @@ def test_combine_in_small_chunks_gives_the_same_gradient_and_consumes_the_inputs
     assert all(g is None for g in ga + gf)
     for p, w in zip(ps, whole):
         assert torch.allclose(p.grad, w)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("name,build", _graph_cases())
+def test_in_place_route_equals_the_general_route_bit_for_bit(name, build, dtype):
+    """With every p.grad None afp_backward combines in place in p.grad; with grads present it takes the
+    general out-of-place route. Adding into zero grads must give the very same bits."""
+    lam = 0.7
+    a, b, c, t = _leaves(dtype, 5)
+    afp_backward(*build(a, b, c, t), [a, b, c], lam=lam)  # in-place route (grads None)
+    fast = [None if p.grad is None else p.grad.clone() for p in (a, b, c)]
+    for p in (a, b, c):
+        p.grad = torch.zeros_like(p)
+    afp_backward(*build(a, b, c, t), [a, b, c], lam=lam)  # general route (grads present)
+    for f, p in zip(fast, (a, b, c)):
+        assert torch.equal(torch.zeros_like(p) if f is None else f, p.grad)
