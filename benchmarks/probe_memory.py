@@ -1,4 +1,4 @@
-"""Peak memory of attention capture: the row probe vs full eager L x L capture, on CPU.
+"""Peak memory of attention capture: the SDPA values trick vs the row probe vs full eager L x L capture, on CPU.
 
 Each layer computes its attention output and a-bar for ``--rows`` query rows over ``--cols`` image keys,
 then one backward runs through everything (capture must keep gradients):
@@ -7,10 +7,16 @@ then one backward runs through everything (capture must keep gradients):
   ``attn_implementation="eager"`` + ``output_attentions=True`` does) and a-bar is read from its rows;
 - ``probe``: the layer runs fused SDPA, and a-bar comes from :func:`afp.kit.probe.probe_attention`
   (only [B, H, rows, L]).
+- ``sdpa``: the layer runs fused SDPA, and a-bar comes from :func:`afp.kit.probe.sdpa_probe_attention`
+  (the values trick: SDPA itself computes the selected rows' probabilities on the image keys, no score
+  matrix saved), pinned to the CPU flash kernel so a fallback to the math kernel would fail; ``sdpa_add``
+  is the same with the causal mask given as an additive float mask instead of a boolean one.
 
 A third run, ``none`` (fused attention, no capture), is the baseline both captures add to; the
-capture-only ratio compares what each adds above it. Two measurements, each method in a fresh subprocess: (1) bytes autograd saves for backward (exact, from
-``torch.autograd.graph.saved_tensors_hooks``), (2) peak resident memory above the process's level before
+capture-only ratio compares what each adds above it, and ``total / none`` is "capture memory vs direct with the
+host on SDPA" (issue 17's target: <= 1.2x). Two measurements, each method in a fresh subprocess: (1) bytes autograd saves for backward (exact, from
+``torch.autograd.graph.saved_tensors_hooks``, each storage counted once: the values trick saves the same keys and
+an expanded identity once per column chunk), (2) peak resident memory above the process's level before
 the run (``ru_maxrss``). Printed with the ratio eager / probe.
 
     python benchmarks/probe_memory.py [--length 600 --batch 2 --heads 8 --dim 64 --layers 12 --rows 16 --cols 512]
@@ -38,7 +44,9 @@ def _rss_now_kib() -> int:
 
 def _run(method: str, args: dict, queue: "mp.Queue") -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from afp.kit.probe import causal_row_mask, probe_attention
+    from torch.nn.attention import SDPBackend, sdpa_kernel
+
+    from afp.kit.probe import causal_row_mask, probe_attention, sdpa_probe_attention
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -50,10 +58,11 @@ def _run(method: str, args: dict, queue: "mp.Queue") -> None:
     for w in weights:
         w.requires_grad_(True)
     x0 = torch.randn(b, length, d * h)
-    saved = {"bytes": 0}
+    saved: dict[int, int] = {}  # storage address -> bytes: a tensor saved twice, or an expanded view, counts once
 
     def pack(t: torch.Tensor) -> torch.Tensor:
-        saved["bytes"] += t.numel() * t.element_size()
+        st = t.untyped_storage()
+        saved[st.data_ptr()] = max(saved.get(st.data_ptr(), 0), st.nbytes())
         return t
 
     base_rss = _rss_now_kib()
@@ -71,6 +80,12 @@ def _run(method: str, args: dict, queue: "mp.Queue") -> None:
                 if method == "probe":
                     mask = causal_row_mask(rows, length)
                     abars.append(probe_attention(q, k, rows, cols, mask=mask).attention)
+                elif method in ("sdpa", "sdpa_add"):
+                    mask = causal_row_mask(rows, length)
+                    if method == "sdpa_add":  # the same mask as an additive float mask (what e.g. Llama hosts pass)
+                        mask = torch.zeros(mask.shape).masked_fill(~mask, float("-inf"))
+                    with sdpa_kernel([SDPBackend.FLASH_ATTENTION]):  # the CPU fused kernel; no silent fallback
+                        abars.append(sdpa_probe_attention(q, k, rows, cols, mask=mask).attention)
                 else:  # "none": fused attention, no capture (the baseline both captures add to)
                     abars.append(out.new_ones(b, len(cols)) + 0 * out.mean())
             x = x + out.transpose(1, 2).reshape(b, length, h * d)
@@ -79,7 +94,7 @@ def _run(method: str, args: dict, queue: "mp.Queue") -> None:
         loss = x.square().mean() + ((abar / abar.sum(-1, keepdim=True) - target) ** 2).sum()
     loss.backward()
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - base_rss
-    queue.put({"method": method, "saved_bytes": saved["bytes"], "peak_rss_bytes": max(0, peak_kib) * 1024,
+    queue.put({"method": method, "saved_bytes": sum(saved.values()), "peak_rss_bytes": max(0, peak_kib) * 1024,
                "abar_sum": float(abar.detach().sum())})
 
 
@@ -108,22 +123,34 @@ def main() -> None:
     out_path = args.pop("json")
     if args["cols"] + 1 > args["length"] - args["rows"]:
         ap.error("--cols must fit before the query rows (cols + 1 <= length - rows)")
-    res = {m: measure(m, args) for m in ("none", "eager", "probe")}
+    methods = ("none", "eager", "probe", "sdpa", "sdpa_add")
+    res = {m: measure(m, args) for m in methods}
     ratio_saved = res["eager"]["saved_bytes"] / res["probe"]["saved_bytes"]
     ratio_rss = res["eager"]["peak_rss_bytes"] / max(1, res["probe"]["peak_rss_bytes"])
-    extra = {m: res[m]["saved_bytes"] - res["none"]["saved_bytes"] for m in ("eager", "probe")}
+    extra = {m: res[m]["saved_bytes"] - res["none"]["saved_bytes"] for m in methods[1:]}
     ratio_capture = extra["eager"] / max(1, extra["probe"])
+    vs_direct = {m: {"saved": res[m]["saved_bytes"] / res["none"]["saved_bytes"],
+                     "peak_rss": res[m]["peak_rss_bytes"] / max(1, res["none"]["peak_rss_bytes"])} for m in methods[1:]}
     print(f"L={args['length']} B={args['batch']} H={args['heads']} d={args['dim']} layers={args['layers']} "
           f"rows={args['rows']} image cols={args['cols']} (CPU, 1 thread, forward + backward)")
-    for m in ("none", "eager", "probe"):
-        print(f"  {m:6s} saved for backward {res[m]['saved_bytes'] / 2**20:8.1f} MiB   "
-              f"peak RSS +{res[m]['peak_rss_bytes'] / 2**20:8.1f} MiB")
+    for m in methods:
+        line = (f"  {m:6s} saved for backward {res[m]['saved_bytes'] / 2**20:8.1f} MiB   "
+                f"peak RSS +{res[m]['peak_rss_bytes'] / 2**20:8.1f} MiB")
+        if m != "none":
+            line += (f"   vs none (direct, fused): saved {vs_direct[m]['saved']:.3f}x, "
+                     f"peak RSS {vs_direct[m]['peak_rss']:.3f}x   capture alone +{extra[m] / 2**20:.1f} MiB")
+        print(line)
     print(f"ratio eager/probe: saved-for-backward {ratio_saved:.2f}x, peak RSS {ratio_rss:.2f}x")
     print(f"capture alone (above 'none', fused attention without capture): eager +{extra['eager'] / 2**20:.1f} MiB, "
-          f"probe +{extra['probe'] / 2**20:.1f} MiB -> {ratio_capture:.1f}x")
+          f"probe +{extra['probe'] / 2**20:.1f} MiB -> {ratio_capture:.1f}x, sdpa values trick "
+          f"+{extra['sdpa'] / 2**20:.1f} MiB (bool mask), +{extra['sdpa_add'] / 2**20:.1f} MiB (additive mask)")
+    for m in methods[1:]:
+        print(f"capture memory vs direct (target <= 1.2x): {m:8s} {vs_direct[m]['saved']:.3f}x saved for backward, "
+              f"{vs_direct[m]['peak_rss']:.3f}x peak RSS")
     if out_path:
         out_path.write_text(json.dumps({"args": args, "results": res, "ratio_saved": ratio_saved,
-                                        "ratio_peak_rss": ratio_rss, "ratio_capture_only": ratio_capture}, indent=2))
+                                        "ratio_peak_rss": ratio_rss, "ratio_capture_only": ratio_capture,
+                                        "vs_direct": vs_direct}, indent=2))
 
 
 if __name__ == "__main__":

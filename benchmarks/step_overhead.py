@@ -1,11 +1,28 @@
-"""Step time and peak memory of direct fine-tuning vs AFP weighted vs AFP + PCGrad, for one adapter.
+"""Step time and peak memory of direct fine-tuning vs AFP weighted vs exact AFP + PCGrad vs the K-step option.
 
-All three modes run in the same process on the same batches, interleaved round-robin so that machine noise
-hits them alike; the script prints medians and the ratios against direct fine-tuning. Peak memory is the
-CPU resident-set peak above its level at the start of the step, sampled every millisecond or CUDA's peak allocation.
+All modes run in the same process on the same batches, interleaved round-robin so that machine noise hits
+them alike; the script prints medians and the ratios against direct fine-tuning. On the CPU the time is the
+stepping thread's CPU time (1 torch thread: every op and the CPU autograd engine run in that thread), which
+other processes on a shared machine inflate far less than wall-clock time; on CUDA it is wall-clock time. Peak memory is the CPU
+resident-set peak above its level at the start of the step, sampled every millisecond, or CUDA's peak
+allocation.
 
-    python benchmarks/step_overhead.py --adapter act [--steps 20] [--size 64] [--batch-size 8]
-Targets (issue 2): weighted <= 1.15x, PCGrad <= 1.6x direct.
+Expected floor of each route, stated before measuring, in units of direct fine-tuning's own phases
+(F = preprocess + forward, B = one backward of the action loss; direct = F + B):
+
+- weighted:   F + B                      (capture adds a few small matmuls; ONE backward of L_act + lam L_afp)
+- pcgrad:     F + 2B                     (exact: two backward passes through the shared graph, one per loss)
+- kstep (K):  F + (1 + 1/K) B            (approximate PCGradSchedule: two passes every K-th step, one between)
+
+A route's AFP backward can be cheaper than B when the attention read depends on only part of the network
+(e.g. it does not reach the action head), never more than B plus the capture's own small graph; so the
+floor ratio is (F + 2B) / (F + B) for exact PCGrad. The script measures F and B on the direct runs and
+prints measured vs floor. ``--phases`` also times the phases of an exact PCGrad step (forward with capture,
+AFP loss, action-gradient pass, AFP-gradient pass, Gramian + sync, combine) to say where time above the
+floor goes; ``--profile N`` prints torch.profiler's top N operators of one PCGrad step.
+
+    python benchmarks/step_overhead.py --adapter act [--steps 20] [--size 64] [--batch-size 8] [--every 4]
+Targets (issue 17, this CPU): exact PCGrad <= 1.4x direct for the VLA builds, <= 1.7x for ACT.
 """
 
 from __future__ import annotations
@@ -22,8 +39,10 @@ import torch
 from torch.utils.data import default_collate
 
 import afp
+import afp.pcgrad as pcg
 from afp.data import MaskedLeRobotDataset, load_metadata
 from afp.mask_store import mask_feature_key
+from afp.pcgrad import PCGradSchedule
 from afp.toydata import ToySpec, build_toy_dataset
 
 # Offline tiny builds of the real architectures (no hub here); pass --policy '{}' JSON to change sizes.
@@ -32,7 +51,7 @@ TINY: dict[str, dict] = {
     "smolvla": {"tiny": True},
     "pi05": {"tiny": True},
     "fastwam": {"tiny": True},
-    "openvla": {},
+    "openvla": {"tiny": True},
     "motus": {"tiny": True},
 }
 
@@ -68,17 +87,64 @@ class _PeakRSS:
         self.peak = max(self.peak, _rss_bytes())
 
 
-def run_step(adapter, policy, raw, params, mode: str, lam: float) -> None:
+def _sync(device: str) -> None:
+    if device.startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+def _clock(device: str):
+    """CPU time of the stepping thread on the CPU (with 1 torch thread every op and the CPU autograd engine
+    run in it), so other users of the shared 2-core machine do not inflate the numbers; wall clock on CUDA."""
+    return time.perf_counter if device.startswith("cuda") else time.thread_time
+
+
+def run_step(adapter, policy, raw, params, mode: str, lam: float, schedule=None, phases=None,
+             device: str = "cpu") -> bool | None:
+    """One training step of ``mode``; with ``phases`` (a dict) the phase times are added to it.
+
+    ``mode="pcgrad_phases"`` is exact PCGrad written out from afp.pcgrad's building blocks (the same
+    arithmetic as ``afp_backward``) so that each phase can be timed. Returns, for ``kstep``, whether the
+    step was an exact one.
+    """
+    clock = _clock(device)
+    t = [clock()]
+
+    def mark(name: str) -> None:
+        if phases is not None:
+            _sync(device)
+            t.append(clock())
+            phases.setdefault(name, []).append(t[-1] - t[-2])
+
     masks = {c: raw[mask_feature_key(c)] for c in adapter.camera_keys(policy)}
     batch = adapter.preprocess(policy, raw)
     out = adapter.forward(policy, batch, capture=mode != "direct")
+    mark("forward")
+    exact = None
     if mode == "direct":
         out.action_loss.backward()
+        mark("backward")
     else:
         w = afp.pool_mask_to_grid(masks, out.grid).to(out.attention.device)
-        afp.afp_backward(out.action_loss, afp.afp_loss(out.attention, w), params, lam=lam, mode=mode)
+        gl = afp.afp_loss(out.attention, w)
+        mark("afp_loss")
+        if mode == "kstep":
+            schedule.backward(out.action_loss, gl, params, lam=lam)
+            exact = schedule.last_exact
+        elif mode == "pcgrad_phases":
+            ps = [p for _, p in params]
+            g_act = pcg.take_grads(out.action_loss, ps, retain_graph=True)
+            mark("grad_act")
+            g_afp = pcg.take_grads(gl.loss, ps, retain_graph=False)
+            mark("grad_afp")
+            gram = pcg.Gram(*pcg.gramian(g_act, g_afp).tolist())
+            mark("gramian")
+            pcg.combine(ps, g_act, g_afp, *pcg.pcgrad_coefficients(gram, lam), consume=True)
+            mark("combine")
+        else:
+            afp.afp_backward(out.action_loss, gl, params, lam=lam, mode=mode)
     for _, p in params:
         p.grad = None
+    return exact
 
 
 def main() -> None:
@@ -91,6 +157,11 @@ def main() -> None:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--policy", default="{}", help="JSON policy overrides (e.g. tiny builds)")
     ap.add_argument("--json", type=Path, help="also write the results here")
+    ap.add_argument("--every", type=int, default=4, help="K of the approximate K-step option (PCGradSchedule)")
+    ap.add_argument("--lam", type=float, default=1.0)
+    ap.add_argument("--phases", action="store_true", help="also time the phases of an exact PCGrad step")
+    ap.add_argument("--profile", type=int, default=0, metavar="N",
+                    help="print torch.profiler's top N operators of one PCGrad step")
     ap.add_argument("--threads", type=int, default=1,
                     help="torch CPU threads (1 is the stable choice on a shared machine: OpenMP spinning under "
                          "contention makes 2-thread timings swing by 10x)")
@@ -108,45 +179,82 @@ def main() -> None:
                                   delta_timestamps=adapter.delta_timestamps(policy, meta))
         raw = default_collate([ds[i] for i in range(args.batch_size)])
     params = adapter.trainable_parameters(policy)
-    modes = ["direct", "weighted", "pcgrad"]
+    modes = ["direct", "weighted", "pcgrad", "kstep"] + (["pcgrad_phases"] if args.phases else [])
+    schedule = PCGradSchedule(every=args.every)
     times: dict[str, list[float]] = {m: [] for m in modes}
+    kstep_kind: list[bool] = []
     mem: dict[str, list[int]] = {m: [] for m in modes}
+    phase_times: dict[str, dict[str, list[float]]] = {"direct": {}, "pcgrad_phases": {}}
     cuda = args.device.startswith("cuda")
+    print(f"adapter={args.adapter} device={args.device} batch={args.batch_size} image={args.size}px "
+          f"threads={torch.get_num_threads()} steps/mode={args.steps} K={args.every}")
+    print("expected floors (F, B = direct's forward and backward): weighted F+B, pcgrad F+2B, "
+          f"kstep F+(1+1/{args.every})B", flush=True)
     for i in range(args.warmup + args.steps):
         for m in modes:  # round-robin: noise hits every mode alike
+            ph = phase_times.get(m) if i >= args.warmup else None
             if cuda:
                 torch.cuda.synchronize()
                 torch.cuda.reset_peak_memory_stats()
                 base = torch.cuda.memory_allocated()
                 t0 = time.perf_counter()
-                run_step(adapter, policy, raw, params, m, lam=1.0)
+                kind = run_step(adapter, policy, raw, params, m, args.lam, schedule, ph, args.device)
                 torch.cuda.synchronize()
                 dt = time.perf_counter() - t0
                 peak = torch.cuda.max_memory_allocated() - base
             else:
                 with _PeakRSS() as rss:
-                    t0 = time.perf_counter()
-                    run_step(adapter, policy, raw, params, m, lam=1.0)
-                    dt = time.perf_counter() - t0
+                    t0 = time.thread_time()  # this thread's CPU time (see _clock)
+                    kind = run_step(adapter, policy, raw, params, m, args.lam, schedule, ph, args.device)
+                    dt = time.thread_time() - t0
                 peak = max(0, rss.peak - rss.base)
             if i >= args.warmup:
                 times[m].append(dt)
                 mem[m].append(peak)
-    med = {m: statistics.median(times[m]) for m in modes}
+                if m == "kstep":
+                    kstep_kind.append(bool(kind))
+    med = {m: statistics.median(times[m]) for m in modes if m != "kstep"}
+    k_exact = [t for t, e in zip(times["kstep"], kstep_kind) if e]
+    k_weighted = [t for t, e in zip(times["kstep"], kstep_kind) if not e]
+    if k_exact and k_weighted:  # robust per-kind medians, combined in the schedule's 1 : K-1 proportion
+        med["kstep"] = (statistics.median(k_exact) + (args.every - 1) * statistics.median(k_weighted)) / args.every
+    else:
+        med["kstep"] = statistics.median(times["kstep"])
+    f_dir = statistics.median(phase_times["direct"]["forward"])  # medians: robust to the shared machine's noise
+    b_dir = statistics.median(phase_times["direct"]["backward"])
+    direct_sum = f_dir + b_dir
+    floors = {"weighted": 1.0, "pcgrad": (f_dir + 2 * b_dir) / direct_sum,
+              "kstep": (f_dir + (1 + 1 / args.every) * b_dir) / direct_sum}
+    ratios = {m: med[m] / med["direct"] for m in ("weighted", "pcgrad", "kstep")}
     res = {
         "adapter": args.adapter, "device": args.device, "batch_size": args.batch_size, "size": args.size,
-        "steps": args.steps, "threads": torch.get_num_threads(),
-        "median_step_s": med,
-        "ratio_weighted": med["weighted"] / med["direct"],
-        "ratio_pcgrad": med["pcgrad"] / med["direct"],
+        "steps": args.steps, "threads": torch.get_num_threads(), "every": args.every,
+        "median_step_s": med, "direct_forward_s": f_dir, "direct_backward_s": b_dir,
+        "ratio": ratios, "floor_ratio": floors,
+        "ratio_weighted": ratios["weighted"], "ratio_pcgrad": ratios["pcgrad"],
         "peak_mem_bytes": {m: max(mem[m]) for m in modes},
     }
-    print(f"adapter={args.adapter} device={args.device} batch={args.batch_size} image={args.size}px "
-          f"threads={torch.get_num_threads()} steps/mode={args.steps}")
+    print(f"direct phases: forward {f_dir * 1000:.1f} ms, backward {b_dir * 1000:.1f} ms")
     for m in modes:
-        print(f"  {m:9s} median {med[m] * 1000:8.1f} ms   peak mem +{max(mem[m]) / 2**20:7.1f} MiB")
-    print(f"ratio weighted/direct = {res['ratio_weighted']:.3f}  (target <= 1.15)")
-    print(f"ratio pcgrad/direct   = {res['ratio_pcgrad']:.3f}  (target <= 1.6)")
+        if m in med:
+            print(f"  {m:13s} median {med[m] * 1000:8.1f} ms   peak mem +{max(mem[m]) / 2**20:7.1f} MiB")
+    target = 1.7 if args.adapter == "act" else 1.4
+    for m in ("weighted", "pcgrad", "kstep"):
+        extra = f"  (target <= {target})" if m == "pcgrad" else ""
+        print(f"ratio {m:8s}/direct = {ratios[m]:.3f}   floor {floors[m]:.3f}{extra}")
+    if args.phases:
+        ph = {k: statistics.median(v) for k, v in phase_times["pcgrad_phases"].items()}
+        res["pcgrad_phases_s"] = ph
+        print("exact PCGrad phases (ms, median): " + ", ".join(f"{k} {v * 1000:.1f}" for k, v in ph.items()))
+        print(f"  vs direct: forward+capture {ph['forward'] / f_dir:.2f}x F, grad_act {ph['grad_act'] / b_dir:.2f}x B, "
+              f"grad_afp {ph['grad_afp'] / b_dir:.2f}x B; gramian + combine {(ph['gramian'] + ph['combine']) / b_dir:.2f}x B")
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+        with profile(activities=acts) as prof:
+            run_step(adapter, policy, raw, params, "pcgrad", args.lam, device=args.device)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profile))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2))
 
