@@ -100,24 +100,51 @@ def _block_dot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.dot(x.reshape(-1).to(dt), y.reshape(-1).to(dt)).to(torch.float64)
 
 
+_SMALL_BLOCK = 1 << 16  # elements: blocks below this are concatenated and reduced together
+
+
 def gramian(g_act: Grads, g_afp: Grads) -> torch.Tensor:
     """``[|g_act|^2, g_act . g_afp, |g_afp|^2]`` over all blocks: a float64 tensor on the gradients' device.
 
     Blocks are reduced in float32 (whatever the gradient dtype: bf16 gradients do not give bf16 dots) and
     summed in float64. Nothing is copied to the host, so the result can be all-reduced (shard-local dots
-    under FSDP sum to the global ones) and read with a single device sync.
+    under FSDP sum to the global ones) and read with a single device sync. Small blocks (biases, norms: most
+    of a transformer's parameter tensors, few of its elements) are concatenated per dtype and reduced with
+    three dots in all instead of three per block: per-block kernel launches were a visible share of the
+    PCGrad step on the tiny VLA builds.
     """
     terms: list[list[torch.Tensor]] = [[], [], []]
     device = None
+    groups: dict[tuple, tuple[list[torch.Tensor], list[torch.Tensor]]] = {}  # small blocks, by kind and dtypes
     for a, f in zip(g_act, g_afp):
+        x = a if a is not None else f
+        if x is None:
+            continue
+        device = x.device
+        if x.numel() < _SMALL_BLOCK:
+            key = (a is not None, f is not None, None if a is None else a.dtype, None if f is None else f.dtype,
+                   x.device)
+            ga, gf = groups.setdefault(key, ([], []))
+            if a is not None:
+                ga.append(a.reshape(-1))
+            if f is not None:
+                gf.append(f.reshape(-1))
+            continue
         if a is not None:
             terms[0].append(_block_dot(a, a))
-            device = a.device
         if f is not None:
             terms[2].append(_block_dot(f, f))
-            device = f.device
         if a is not None and f is not None:
             terms[1].append(_block_dot(a, f))
+    for ga, gf in groups.values():
+        a_cat = torch.cat(ga) if ga else None
+        f_cat = torch.cat(gf) if gf else None
+        if a_cat is not None:
+            terms[0].append(_block_dot(a_cat, a_cat))
+        if f_cat is not None:
+            terms[2].append(_block_dot(f_cat, f_cat))
+        if a_cat is not None and f_cat is not None:
+            terms[1].append(_block_dot(a_cat, f_cat))
     zero = torch.zeros((), dtype=torch.float64, device=device)
     return torch.stack([torch.stack(t).sum() if t else zero for t in terms])
 

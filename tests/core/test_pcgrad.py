@@ -312,3 +312,26 @@ def test_in_place_route_equals_the_general_route_bit_for_bit(name, build, dtype)
     afp_backward(*build(a, b, c, t), [a, b, c], lam=lam)  # general route (grads present)
     for f, p in zip(fast, (a, b, c)):
         assert torch.equal(torch.zeros_like(p) if f is None else f, p.grad)
+
+
+def test_gramian_of_many_small_and_large_mixed_blocks_equals_float64_reference():
+    """Small blocks are concatenated per dtype before their dots; the result must still be the exact Gramian."""
+    from afp.pcgrad import _SMALL_BLOCK, gramian
+
+    g = torch.Generator().manual_seed(3)
+    shapes = [(7,), (3, 5), (_SMALL_BLOCK + 11,), (2,), (1,), (4, 4), (_SMALL_BLOCK,)]
+    dtypes = [torch.float32, torch.bfloat16, torch.float32, torch.float64, torch.bfloat16, torch.float32, torch.float32]
+    g_act, g_afp = [], []
+    for i, (shape, dt) in enumerate(zip(shapes, dtypes)):
+        a = torch.randn(shape, generator=g).to(dt)
+        f = torch.randn(shape, generator=g).to(dt)
+        g_act.append(None if i == 3 else a)  # act-only, afp-only and shared small blocks all occur
+        g_afp.append(None if i in (4, 5) else f)
+    got = gramian(g_act, g_afp)
+    zero = [torch.zeros(s, dtype=torch.float64) for s in shapes]
+    fa = torch.cat([(z if x is None else x.double()).reshape(-1) for z, x in zip(zero, g_act)])
+    ff = torch.cat([(z if x is None else x.double()).reshape(-1) for z, x in zip(zero, g_afp)])
+    ref = torch.stack([fa @ fa, fa @ ff, ff @ ff])
+    assert got.dtype == torch.float64
+    assert torch.allclose(got, ref, rtol=1e-5, atol=1e-3)
+    assert gramian([None, None], [None, None]).tolist() == [0.0, 0.0, 0.0]
