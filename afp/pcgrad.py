@@ -268,7 +268,10 @@ def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Seque
                     mode: Mode) -> tuple[PCGradStats, float]:
     """The two-gradient step; also returns the projection ratio ``g_act . g_afp / |g_act|^2`` (0 if none)."""
     losses = _loss_pair(action_loss, afp_loss)
-    if (not _distributed() and action_loss.requires_grad and all(p.grad is None for p in ps)):
+    # backward() would fire post-accumulate-grad hooks (e.g. an optimiser stepping in backward) with the action
+    # gradient alone; parameters carrying such hooks take the general route, which fires none (as before).
+    if (not _distributed() and action_loss.requires_grad
+            and all(p.grad is None and getattr(p, "_post_accumulate_grad_hooks", None) is None for p in ps)):
         return _exact_backward_into_grad(action_loss, afp_loss, ps, lam, mode, losses)
     g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
     g_afp = take_grads(afp_loss, ps, retain_graph=False)

@@ -335,3 +335,13 @@ def test_gramian_of_many_small_and_large_mixed_blocks_equals_float64_reference()
     assert got.dtype == torch.float64
     assert torch.allclose(got, ref, rtol=1e-5, atol=1e-3)
     assert gramian([None, None], [None, None]).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_post_accumulate_grad_hooks_never_see_the_action_gradient_alone():
+    """The in-place route runs backward(), which fires these hooks; parameters with hooks take the general route."""
+    p, act, aux = _two_losses(4, True)
+    expected, _ = manual(p, act, aux, lam=0.7)
+    seen = []
+    p.register_post_accumulate_grad_hook(lambda t: seen.append(t.grad.clone()))
+    afp_backward(act, aux, [p], lam=0.7)
+    assert seen == [] and torch.allclose(p.grad, expected, atol=1e-6)
