@@ -147,6 +147,46 @@ def run_step(adapter, policy, raw, params, mode: str, lam: float, schedule=None,
     return exact
 
 
+def compare_training(adapter, policy, samples: list, args: argparse.Namespace) -> None:
+    """Exact PCGrad vs PCGradSchedule(every=K) over the same N steps: final losses and projection rates."""
+    initial = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    results = {}
+    for name in ("exact", f"kstep{args.every}"):
+        policy.load_state_dict(initial)  # the same weights for both runs (the adapter's per-policy state stays)
+        torch.manual_seed(0)  # the same dropout / noise draws
+        pol = policy
+        params = adapter.trainable_parameters(pol)
+        opt = torch.optim.Adam([p for _, p in params], lr=1e-4)
+        sched = PCGradSchedule(every=1 if name == "exact" else args.every)
+        g = torch.Generator().manual_seed(0)
+        log = {"action_loss": [], "afp_loss": [], "projected_exact": []}
+        for _ in range(args.train):
+            idx = torch.randint(len(samples), (args.batch_size,), generator=g).tolist()
+            raw = default_collate([samples[i] for i in idx])
+            masks = {c: raw[mask_feature_key(c)] for c in adapter.camera_keys(pol)}
+            out = adapter.forward(pol, adapter.preprocess(pol, raw), capture=True)
+            gl = afp.afp_loss(out.attention, afp.pool_mask_to_grid(masks, out.grid).to(out.attention.device))
+            stats = sched.backward(out.action_loss, gl, params, lam=args.lam)
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            log["action_loss"].append(float(out.action_loss.detach()))
+            log["afp_loss"].append(float(gl.loss.detach()))
+            if sched.last_exact:
+                log["projected_exact"].append(float(stats.projected))
+        last = max(1, args.train // 4)
+        results[name] = {"action_loss_last_quarter": statistics.mean(log["action_loss"][-last:]),
+                         "afp_loss_last_quarter": statistics.mean(log["afp_loss"][-last:]),
+                         "projection_rate_on_exact_steps": statistics.mean(log["projected_exact"]),
+                         "exact_steps": len(log["projected_exact"])}
+    print(f"adapter={args.adapter}: {args.train} Adam steps (lr 1e-4, lam {args.lam}) from the same weights, same batches")
+    for name, r in results.items():
+        print(f"  {name:8s} action loss (mean of last quarter) {r['action_loss_last_quarter']:.5f}   AFP loss "
+              f"{r['afp_loss_last_quarter']:.6f}   projected on {r['projection_rate_on_exact_steps']:.0%} of "
+              f"{r['exact_steps']} exact steps")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=2))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--adapter", default="act")
@@ -160,6 +200,9 @@ def main() -> None:
     ap.add_argument("--every", type=int, default=4, help="K of the approximate K-step option (PCGradSchedule)")
     ap.add_argument("--lam", type=float, default=1.0)
     ap.add_argument("--phases", action="store_true", help="also time the phases of an exact PCGrad step")
+    ap.add_argument("--train", type=int, default=0, metavar="N",
+                    help="instead of timing: N Adam steps from the same initial weights with exact PCGrad and with "
+                         "the K-step option, on the same batches; prints both runs' losses and projection rates")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
                     help="print torch.profiler's top N operators of one PCGrad step")
     ap.add_argument("--threads", type=int, default=1,
@@ -178,6 +221,9 @@ def main() -> None:
         ds = MaskedLeRobotDataset(str(root), cameras=adapter.camera_keys(policy),
                                   delta_timestamps=adapter.delta_timestamps(policy, meta))
         raw = default_collate([ds[i] for i in range(args.batch_size)])
+        ds = [ds[i] for i in range(len(ds))]  # read now: the dataset folder goes away with tmp
+    if args.train:
+        return compare_training(adapter, policy, ds, args)
     params = adapter.trainable_parameters(policy)
     modes = ["direct", "weighted", "pcgrad", "kstep"] + (["pcgrad_phases"] if args.phases else [])
     schedule = PCGradSchedule(every=args.every)
