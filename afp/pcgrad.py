@@ -15,7 +15,8 @@ other execution strategies can reuse them:
 - :func:`combine` - accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` in fresh storage.
 
 (A caller that can get the Gramian another way can also skip :func:`combine` and run one backward of
-``c_act * L_act + c_afp * L_afp``, which has the same gradient.)
+``c_act * L_act + c_afp * L_afp``, which has the same gradient.) :class:`PCGradSchedule` is the
+approximate K-step option built that way: exact coefficients every K steps, one weighted backward between.
 
 The result is *accumulated* into ``p.grad`` exactly like ``backward()``: unused parameters keep
 ``p.grad is None``, and the gradients autograd hands back are never modified in place (autograd may return
@@ -99,24 +100,51 @@ def _block_dot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.dot(x.reshape(-1).to(dt), y.reshape(-1).to(dt)).to(torch.float64)
 
 
+_SMALL_BLOCK = 1 << 16  # elements: blocks below this are concatenated and reduced together
+
+
 def gramian(g_act: Grads, g_afp: Grads) -> torch.Tensor:
     """``[|g_act|^2, g_act . g_afp, |g_afp|^2]`` over all blocks: a float64 tensor on the gradients' device.
 
     Blocks are reduced in float32 (whatever the gradient dtype: bf16 gradients do not give bf16 dots) and
     summed in float64. Nothing is copied to the host, so the result can be all-reduced (shard-local dots
-    under FSDP sum to the global ones) and read with a single device sync.
+    under FSDP sum to the global ones) and read with a single device sync. Small blocks (biases, norms: most
+    of a transformer's parameter tensors, few of its elements) are concatenated per dtype and reduced with
+    three dots in all instead of three per block: per-block kernel launches were a visible share of the
+    PCGrad step on the tiny VLA builds.
     """
     terms: list[list[torch.Tensor]] = [[], [], []]
     device = None
+    groups: dict[tuple, tuple[list[torch.Tensor], list[torch.Tensor]]] = {}  # small blocks, by kind and dtypes
     for a, f in zip(g_act, g_afp):
+        x = a if a is not None else f
+        if x is None:
+            continue
+        device = x.device
+        if x.numel() < _SMALL_BLOCK:
+            key = (a is not None, f is not None, None if a is None else a.dtype, None if f is None else f.dtype,
+                   x.device)
+            ga, gf = groups.setdefault(key, ([], []))
+            if a is not None:
+                ga.append(a.reshape(-1))
+            if f is not None:
+                gf.append(f.reshape(-1))
+            continue
         if a is not None:
             terms[0].append(_block_dot(a, a))
-            device = a.device
         if f is not None:
             terms[2].append(_block_dot(f, f))
-            device = f.device
         if a is not None and f is not None:
             terms[1].append(_block_dot(a, f))
+    for ga, gf in groups.values():
+        a_cat = torch.cat(ga) if ga else None
+        f_cat = torch.cat(gf) if gf else None
+        if a_cat is not None:
+            terms[0].append(_block_dot(a_cat, a_cat))
+        if f_cat is not None:
+            terms[2].append(_block_dot(f_cat, f_cat))
+        if a_cat is not None and f_cat is not None:
+            terms[1].append(_block_dot(a_cat, f_cat))
     zero = torch.zeros((), dtype=torch.float64, device=device)
     return torch.stack([torch.stack(t).sum() if t else zero for t in terms])
 
@@ -205,6 +233,117 @@ def _all_reduce_mean(params: Sequence[torch.Tensor], grads: Grads) -> Grads:
     return out
 
 
+def _validate(action_loss: torch.Tensor, afp_loss: torch.Tensor | GroundingLoss, lam: float,
+              mode: str) -> tuple[torch.Tensor, float]:
+    if isinstance(afp_loss, GroundingLoss):
+        afp_loss = afp_loss.loss
+    if mode not in ("pcgrad", "weighted"):
+        raise ValueError(f"mode must be 'pcgrad' or 'weighted', got {mode!r}")
+    if not math.isfinite(float(lam)) or lam < 0:
+        raise ValueError(f"lam must be a finite number >= 0, got {lam}")
+    if action_loss.dim() != 0 or afp_loss.dim() != 0:
+        raise ValueError("action_loss and afp_loss must be scalars")
+    return afp_loss, float(lam)
+
+
+def _loss_pair(action_loss: torch.Tensor, afp_loss: torch.Tensor) -> torch.Tensor:
+    return torch.stack([action_loss.detach().to(torch.float64),
+                        afp_loss.detach().to(action_loss.device, torch.float64)])
+
+
+def _weighted_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor],
+                       c_act: float, c_afp: float) -> None:
+    """ONE backward of ``c_act * L_act + c_afp * L_afp`` (under torch.distributed: averaged over ranks)."""
+    _check_losses(_loss_pair(action_loss, afp_loss).tolist())  # the one sync
+    act = action_loss if c_act == 1.0 else c_act * action_loss  # weighted mode: the plain sum, no extra node
+    total = act + c_afp * afp_loss if afp_loss.requires_grad else act
+    if not _distributed():
+        total.backward(inputs=list(ps))
+        return
+    g = _all_reduce_mean(ps, take_grads(total, ps, retain_graph=False))
+    combine(ps, g, [None] * len(ps), 1.0, 0.0, consume=True)
+
+
+def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor], lam: float,
+                    mode: Mode) -> tuple[PCGradStats, float]:
+    """The two-gradient step; also returns the projection ratio ``g_act . g_afp / |g_act|^2`` (0 if none)."""
+    losses = _loss_pair(action_loss, afp_loss)
+    # backward() would fire post-accumulate-grad hooks (e.g. an optimiser stepping in backward) with the action
+    # gradient alone; parameters carrying such hooks take the general route, which fires none (as before).
+    if (not _distributed() and action_loss.requires_grad
+            and all(p.grad is None and getattr(p, "_post_accumulate_grad_hooks", None) is None for p in ps)):
+        return _exact_backward_into_grad(action_loss, afp_loss, ps, lam, mode, losses)
+    g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
+    g_afp = take_grads(afp_loss, ps, retain_graph=False)
+    if _distributed():
+        g_act, g_afp = _all_reduce_mean(ps, g_act), _all_reduce_mean(ps, g_afp)
+    gram_t = gramian(g_act, g_afp)
+    host = torch.cat([losses, gram_t.to(losses.device)]).tolist()  # the one sync
+    _check_losses(host[:2])
+    gram = Gram(*host[2:])
+    if not all(math.isfinite(v) for v in gram):
+        raise FloatingPointError(f"the gradients are not finite (|g_act|^2={gram.act_act}, |g_afp|^2={gram.afp_afp}); "
+                                 "refusing to apply them")
+    c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
+    combine(ps, g_act, g_afp, c_act, c_afp, consume=True)
+    return _stats(gram, mode)
+
+
+def _stats(gram: Gram, mode: Mode) -> tuple[PCGradStats, float]:
+    denom = math.sqrt(gram.act_act * gram.afp_afp)
+    cosine = gram.act_afp / denom if denom > 0 else 0.0
+    projected = mode == "pcgrad" and is_conflict(gram)
+    ratio = gram.act_afp / gram.act_act if projected else 0.0
+    return PCGradStats(cosine, projected, math.sqrt(gram.act_act), math.sqrt(gram.afp_afp), gram.act_afp), ratio
+
+
+def _exact_backward_into_grad(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor],
+                              lam: float, mode: Mode, losses: torch.Tensor) -> tuple[PCGradStats, float]:
+    """The two-pass step when every ``p.grad`` is None (the usual ``zero_grad(set_to_none=True)`` loop).
+
+    The action gradient goes straight into ``p.grad`` with ``backward()`` (autograd's AccumulateGrad adopts
+    its own buffer or copies it, so ``p.grad`` is ours to modify, as optimisers and clipping do) and the
+    combination is done in place: ``p.grad = c_act * p.grad + c_afp * g_afp``. That saves allocating and
+    writing a third full gradient (the out-of-place :func:`combine`), which showed up in ACT's profile.
+    Same arithmetic as the general path; on non-finite values ``p.grad`` is reset to None (as it was).
+    """
+    action_loss.backward(inputs=list(ps), retain_graph=afp_loss.requires_grad)
+    g_act: Grads = [p.grad for p in ps]
+    g_afp = take_grads(afp_loss, ps, retain_graph=False)
+    gram_t = gramian(g_act, g_afp)
+    host = torch.cat([losses, gram_t.to(losses.device)]).tolist()  # the one sync
+    gram = Gram(*host[2:])
+    if not all(math.isfinite(v) for v in host):
+        for p in ps:
+            p.grad = None  # leave p.grad as it was before the call
+        _check_losses(host[:2])
+        raise FloatingPointError(f"the gradients are not finite (|g_act|^2={gram.act_act}, |g_afp|^2={gram.afp_afp}); "
+                                 "refusing to apply them")
+    c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
+    # In place only for float32/float64: on the CPU, in-place and out-of-place foreach multiplication of
+    # bf16/fp16 round the scalar differently, so low-precision blocks take combine's out-of-place ops.
+    low = [i for i, a in enumerate(g_act) if a is not None and a.dtype not in (torch.float32, torch.float64)]
+    if low:
+        lows = set(low)
+        for p in (ps[i] for i in low):
+            p.grad = None
+        combine([ps[i] for i in low], [g_act[i] for i in low], [g_afp[i] for i in low], c_act, c_afp)
+        g_act = [None if i in lows else a for i, a in enumerate(g_act)]
+        g_afp = [None if i in lows else f for i, f in enumerate(g_afp)]
+    both = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is not None]
+    only_act = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is not None and f is None]
+    only_afp = [i for i, (a, f) in enumerate(zip(g_act, g_afp)) if a is None and f is not None]
+    if c_act != 1.0 and (both or only_act):
+        torch._foreach_mul_([g_act[i] for i in both + only_act], c_act)  # type: ignore[misc]
+    if both:
+        torch._foreach_add_([g_act[i] for i in both], [g_afp[i].to(g_act[i].dtype) for i in both],  # type: ignore[misc, union-attr]
+                            alpha=c_afp)
+    if only_afp:
+        for i, g in zip(only_afp, torch._foreach_mul([g_afp[i] for i in only_afp], c_afp)):  # type: ignore[misc]
+            ps[i].grad = g.to(ps[i].dtype)
+    return _stats(gram, mode)
+
+
 def afp_backward(
     action_loss: torch.Tensor,
     afp_loss: torch.Tensor | GroundingLoss,
@@ -219,40 +358,78 @@ def afp_backward(
     per call: the losses' finiteness and the Gramian come back to the host together. Non-finite losses or
     gradients raise :class:`FloatingPointError` and leave ``p.grad`` untouched.
     """
-    if isinstance(afp_loss, GroundingLoss):
-        afp_loss = afp_loss.loss
-    if mode not in ("pcgrad", "weighted"):
-        raise ValueError(f"mode must be 'pcgrad' or 'weighted', got {mode!r}")
-    if not math.isfinite(float(lam)) or lam < 0:
-        raise ValueError(f"lam must be a finite number >= 0, got {lam}")
-    lam = float(lam)
-    if action_loss.dim() != 0 or afp_loss.dim() != 0:
-        raise ValueError("action_loss and afp_loss must be scalars")
+    afp_loss, lam = _validate(action_loss, afp_loss, lam, mode)
     ps = _params(params)
-    losses = torch.stack([action_loss.detach().to(torch.float64),
-                          afp_loss.detach().to(action_loss.device, torch.float64)])
     if mode == "weighted" and not _distributed():
-        _check_losses(losses.tolist())  # the one sync
-        total = action_loss + lam * afp_loss if afp_loss.requires_grad else action_loss
-        total.backward(inputs=ps)
+        _weighted_backward(action_loss, afp_loss, ps, 1.0, lam)
         return PCGradStats(float("nan"), False, float("nan"), float("nan"), float("nan"))
-    g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
-    g_afp = take_grads(afp_loss, ps, retain_graph=False)
-    if _distributed():
-        g_act, g_afp = _all_reduce_mean(ps, g_act), _all_reduce_mean(ps, g_afp)
-    gram_t = gramian(g_act, g_afp)
-    host = torch.cat([losses, gram_t.to(losses.device)]).tolist()  # the one sync
-    _check_losses(host[:2])
-    gram = Gram(*host[2:])
-    if not all(math.isfinite(v) for v in gram):
-        raise FloatingPointError(f"the gradients are not finite (|g_act|^2={gram.act_act}, |g_afp|^2={gram.afp_afp}); "
-                                 "refusing to apply them")
-    c_act, c_afp = pcgrad_coefficients(gram, lam, mode)
-    combine(ps, g_act, g_afp, c_act, c_afp, consume=True)
-    denom = math.sqrt(gram.act_act * gram.afp_afp)
-    cosine = gram.act_afp / denom if denom > 0 else 0.0
-    return PCGradStats(cosine, mode == "pcgrad" and is_conflict(gram), math.sqrt(gram.act_act),
-                       math.sqrt(gram.afp_afp), gram.act_afp)
+    return _exact_backward(action_loss, afp_loss, ps, lam, mode)[0]
+
+
+class PCGradSchedule:
+    """APPROXIMATE PCGrad: the exact two-gradient step every ``every`` calls, one weighted backward between.
+
+    Exact PCGrad needs two backward passes (``forward + 2 backward``); this option trades exactness for
+    about ``forward + (1 + 1/K) backward``. On an exact step (the first call, then every ``every``-th) it
+    runs :func:`afp_backward` and stores the projection ratio ``r = g_act . g_afp / |g_act|^2`` (0 when the
+    gradients did not conflict). Every other call runs ONE backward of
+    ``(1 - lam * r) * L_act + lam * L_afp``: the last exact step's coefficients (``lam`` is taken from the
+    call, so a lam schedule still applies). Between exact steps nothing checks that the AFP gradient still
+    does not oppose the action gradient -- that is the approximation. ``every=1`` is exact PCGrad.
+
+    Under ``torch.distributed`` the exact steps decide on the global batch (as :func:`afp_backward`), so
+    every rank holds the same ratio; the weighted steps average their one gradient across ranks.
+    The returned stats of a weighted step carry NaN norms/cosine and ``projected`` of the stored decision;
+    :attr:`last_exact` says which kind of step ran.
+    """
+
+    def __init__(self, every: int) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"every must be an integer >= 1 (1 = exact PCGrad every step), got {every!r}")
+        self.every = every
+        self.calls = 0
+        self.ratio: float | None = None  # from the last exact step
+        self.projected = False
+        self.last_exact = False
+
+    def coefficients(self, lam: float) -> tuple[float, float]:
+        """``(c_act, c_afp)`` the next weighted step would use (after at least one exact step)."""
+        if self.ratio is None:
+            raise RuntimeError("no exact PCGrad step has run yet, so there are no coefficients to reuse")
+        return 1.0 - float(lam) * self.ratio, float(lam)
+
+    def backward(
+        self,
+        action_loss: torch.Tensor,
+        afp_loss: torch.Tensor | GroundingLoss,
+        params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.Parameter]],
+        lam: float,
+    ) -> PCGradStats:
+        """Accumulate this step's gradient into ``p.grad`` (exact or weighted, see the class docstring)."""
+        afp_loss, lam = _validate(action_loss, afp_loss, lam, "pcgrad")
+        ps = _params(params)
+        exact = self.ratio is None or self.calls % self.every == 0
+        if exact:
+            stats, ratio = _exact_backward(action_loss, afp_loss, ps, lam, "pcgrad")
+            self.ratio, self.projected = ratio, stats.projected
+        else:
+            c_act, c_afp = self.coefficients(lam)
+            _weighted_backward(action_loss, afp_loss, ps, c_act, c_afp)
+            nan = float("nan")
+            stats = PCGradStats(nan, self.projected, nan, nan, nan)
+        self.calls += 1
+        self.last_exact = exact
+        return stats
+
+    def state_dict(self) -> dict[str, float | int | bool | None]:
+        """For checkpoints: a resumed run keeps its place in the K-step cycle and the stored ratio."""
+        return {"every": self.every, "calls": self.calls, "ratio": self.ratio, "projected": self.projected}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state.get("every") != self.every:
+            raise ValueError(f"the saved schedule ran every={state.get('every')}, this one every={self.every}; "
+                             "resume with the same every or start a fresh schedule")
+        self.calls, self.ratio, self.projected = int(state["calls"]), state["ratio"], bool(state["projected"])
 
 
 def _check_losses(values: Sequence[float]) -> None:
