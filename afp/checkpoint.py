@@ -52,6 +52,11 @@ def fingerprint(adapter: str, named_params: list[tuple[str, torch.nn.Parameter]]
     return h.hexdigest()[:16]
 
 
+def rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """This process's RNG state (torch, CUDA, numpy, python): tensors and JSON-able metadata."""
+    return _rng_state()
+
+
 def _rng_state() -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     tensors = {"torch": torch.get_rng_state()}
     if torch.cuda.is_available() and torch.cuda.is_initialized():
@@ -138,11 +143,14 @@ def save_checkpoint(
     fp: str,
     extra: dict[str, Any] | None = None,
     keep: int = 2,
+    rng_states: list[tuple[dict[str, torch.Tensor], dict[str, Any]]] | None = None,
 ) -> Path:
     """Write ``run_dir/checkpoints/step_XXXXXXXX`` durably and atomically, then point ``latest`` at it.
 
     Kept checkpoints beyond ``keep`` are pruned, as are folders of later steps than this one (left by an
-    abandoned future, e.g. after resuming from a fallback checkpoint).
+    abandoned future, e.g. after resuming from a fallback checkpoint). ``rng_states`` holds every rank's
+    :func:`rng_state` (index = rank) in a multi-process run; rank 0 alone writes them all. Without it the
+    calling process's RNG state is saved (one process).
     """
     ckpt_root = Path(run_dir) / "checkpoints"
     final = ckpt_root / f"step_{step:08d}"
@@ -155,7 +163,10 @@ def save_checkpoint(
             save_file({n: p.detach().cpu().contiguous() for n, p in named_params}, str(tmp / FILES[0]))
             opt_t, opt_meta = _optimizer_tensors(optimizer)
             save_file(opt_t, str(tmp / FILES[1]))
-            rng_t, rng_meta = _rng_state()
+            states = rng_states or [_rng_state()]
+            rng_t, rng_meta = dict(states[0][0]), states[0][1]
+            for r, (tensors, _) in enumerate(states[1:], start=1):
+                rng_t.update({f"rank{r}.{k}": v for k, v in tensors.items()})
             save_file(rng_t, str(tmp / FILES[2]))
             state = {
                 "format": FORMAT,
@@ -166,6 +177,8 @@ def save_checkpoint(
                 "optimizer": opt_meta,
                 "scheduler": scheduler.state_dict() if scheduler is not None else None,
                 "rng": rng_meta,
+                "world_size": len(states),
+                "rng_ranks": [meta for _, meta in states[1:]],
                 "extra": extra or {},
                 "files": {name: sha256_file(tmp / name) for name in FILES},
             }
@@ -266,13 +279,23 @@ def load_checkpoint(
     scheduler: Any,
     fp: str,
     verified: bool = False,
+    rank: int = 0,
+    world_size: int = 1,
 ) -> TrainState:
-    """Restore weights, optimiser, scheduler and RNG in place; return the step and saved config.
+    """Restore weights, optimiser, scheduler and this rank's RNG in place; return the step and saved config.
 
     Every file is checked against its sha256 first (unless ``verified``: :func:`latest_checkpoint` just
-    did), so a corrupt checkpoint changes nothing.
+    did), so a corrupt checkpoint changes nothing. A checkpoint holds one RNG state per rank, so it resumes
+    only under the world size that wrote it.
     """
     state = json.loads((path / "state.json").read_text()) if verified else verify_checkpoint(path)
+    saved_world = int(state.get("world_size", 1))
+    if saved_world != world_size:
+        raise CheckpointError(
+            f"checkpoint {path} was written by {saved_world} process(es) but this run has {world_size}: it holds one "
+            f"RNG state per process, so resume with {saved_world} process(es) "
+            f"(torchrun --nproc-per-node {saved_world}, same --batch-size)"
+        )
     if state.get("fingerprint") != fp:
         raise CheckpointError(
             f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
@@ -296,5 +319,10 @@ def load_checkpoint(
         raise CheckpointError(f"checkpoint {path}: optimiser state does not fit: {e}") from e
     if scheduler is not None and state.get("scheduler") is not None:
         scheduler.load_state_dict(state["scheduler"])
-    _set_rng_state(rng_t, state["rng"])
+    if rank == 0:
+        _set_rng_state({k: v for k, v in rng_t.items() if not k.startswith("rank")}, state["rng"])
+    else:
+        prefix = f"rank{rank}."
+        _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
+                       state["rng_ranks"][rank - 1])
     return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}))

@@ -74,7 +74,8 @@ class FinetuneConfig(_Strict):
     episodes: list[int] | None = None
     output_dir: Path = Path("runs/finetune")
     steps: int = Field(1000, gt=0)
-    batch_size: int = Field(8, gt=0)
+    batch_size: int = Field(8, gt=0, description="samples per forward pass, over all processes together")
+    grad_accum: int = Field(1, ge=1, description="forward passes per optimiser step: the update of a grad_accum-times larger batch")
     seed: int = 0
     device: str = "cpu"
     amp: Literal["off", "bf16"] = Field(
@@ -83,6 +84,7 @@ class FinetuneConfig(_Strict):
     log_every: int = Field(10, gt=0)
     save_every: int = Field(500, gt=0)
     keep_checkpoints: int = Field(2, gt=0)
+    rank_trace: bool = Field(False, description="each process writes ranks/rank<R>.jsonl: its sample indices and projection decision per step")
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     afp: AFPConfig = Field(default_factory=AFPConfig)
@@ -99,7 +101,8 @@ class FinetuneConfig(_Strict):
 
 
 # Fields that may differ between a run and its resumption (everything else must match).
-RESUMABLE_CHANGES = {"steps", "log_every", "save_every", "keep_checkpoints", "num_workers", "output_dir"}
+RESUMABLE_CHANGES = {"steps", "log_every", "save_every", "keep_checkpoints", "num_workers", "output_dir",
+                     "rank_trace"}
 
 
 def _parse_value(text: str) -> Any:

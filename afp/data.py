@@ -168,3 +168,46 @@ class StepBatches(Dataset):
     def __getitem__(self, k: int) -> dict[str, Any]:
         idx = batch_indices(self.first_step + k, self.batch_size, len(self.dataset), self.seed)  # type: ignore[arg-type]
         return default_collate([self.dataset[i] for i in idx])
+
+
+def shard_bounds(n: int, world: int, rank: int) -> tuple[int, int]:
+    """``[lo, hi)`` of rank ``rank``'s contiguous share of ``n`` items (sizes differ by at most one)."""
+    return n * rank // world, n * (rank + 1) // world
+
+
+def step_shards(step: int, batch_size: int, n: int, seed: int, *, accum: int = 1, rank: int = 0,
+                world: int = 1) -> list[list[int]]:
+    """This rank's sample indices for each of the ``accum`` micro-batches of training step ``step``.
+
+    The step's global batch is ``batch_indices(step, batch_size * accum, ...)``, the same whatever the world
+    size; micro-batch ``m`` is its ``m``-th run of ``batch_size`` samples, and each rank takes a contiguous,
+    disjoint share of every micro-batch. So ``accum=K`` sees exactly the samples of a ``K``-times larger
+    batch, and the union over ranks is the single-process batch.
+    """
+    if batch_size < world:
+        raise DatasetError(f"batch size {batch_size} is smaller than the {world} processes: every rank needs at "
+                           f"least one sample per micro-batch; use --batch-size >= {world}")
+    full = batch_indices(step, batch_size * accum, n, seed)
+    out = []
+    for m in range(accum):
+        lo, hi = shard_bounds(batch_size, world, rank)
+        out.append(full[m * batch_size + lo : m * batch_size + hi])
+    return out
+
+
+class ShardedStepBatches(StepBatches):
+    """Item ``k``: this rank's micro-batches of step ``first_step + k``, ``{"indices": [[...]], "micro": [batch]}``.
+
+    Indices are a pure function of (seed, step, batch size, accum, rank, world), so a resume at step ``k``
+    sees what an uninterrupted run would have seen.
+    """
+
+    def __init__(self, dataset: Dataset, *, batch_size: int, seed: int, first_step: int, last_step: int,
+                 accum: int = 1, rank: int = 0, world: int = 1) -> None:
+        super().__init__(dataset, batch_size=batch_size, seed=seed, first_step=first_step, last_step=last_step)
+        self.accum, self.rank, self.world = accum, rank, world
+
+    def __getitem__(self, k: int) -> dict[str, Any]:  # type: ignore[override]
+        shards = step_shards(self.first_step + k, self.batch_size, len(self.dataset), self.seed,  # type: ignore[arg-type]
+                             accum=self.accum, rank=self.rank, world=self.world)
+        return {"indices": shards, "micro": [default_collate([self.dataset[i] for i in idx]) for idx in shards]}

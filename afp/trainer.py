@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 import signal
 import threading
@@ -20,6 +21,7 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
+import torch.distributed as dist
 from torch.utils.data import DataLoader
 
 from afp.atomic import atomic_write_text, storage_errors
@@ -30,15 +32,16 @@ from afp.checkpoint import (
     latest_checkpoint,
     load_checkpoint,
     remove_stale,
+    rng_state,
     save_checkpoint,
 )
 from afp.config import RESUMABLE_CHANGES, FinetuneConfig
 from afp.curves import plot_curves, read_jsonl
-from afp.data import MaskedLeRobotDataset, StepBatches, load_metadata
+from afp.data import MaskedLeRobotDataset, ShardedStepBatches, load_metadata
 from afp.errors import UserError
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp.mask_store import mask_feature_key
-from afp.pcgrad import afp_backward
+from afp.pcgrad import Gram, afp_backward, combine, gramian, is_conflict, pcgrad_coefficients, take_grads
 from afp.plugins import get_adapter
 from afp.protocol import adapter_info, check_attention
 
@@ -64,6 +67,54 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+@dataclass
+class DistContext:
+    """Where this process stands in a multi-process run (``world == 1``: a plain single-process run)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    owns_group: bool = False  # this run initialised the process group, so it also destroys it
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    @property
+    def active(self) -> bool:
+        return self.world > 1
+
+    def sum_(self, t: torch.Tensor) -> torch.Tensor:
+        """All-reduce (sum) in place; a no-op in one process."""
+        if self.active:
+            dist.all_reduce(t, op=dist.ReduceOp.SUM)
+        return t
+
+
+def init_distributed(device: str) -> DistContext:
+    """Join the process group that ``torchrun`` / ``accelerate launch`` describe in the environment.
+
+    ``WORLD_SIZE`` unset or 1: one process, nothing initialised. A group someone already initialised (a
+    user's own launcher) is used as it is. Backend: NCCL for CUDA, gloo otherwise.
+    """
+    if dist.is_available() and dist.is_initialized():
+        world = dist.get_world_size()
+        return DistContext(dist.get_rank(), world, int(os.environ.get("LOCAL_RANK", dist.get_rank())))
+    world = int(os.environ.get("WORLD_SIZE", "1") or 1)
+    if world <= 1:
+        return DistContext()
+    missing = [k for k in ("RANK", "MASTER_ADDR", "MASTER_PORT") if k not in os.environ]
+    if missing:
+        raise TrainingError(f"WORLD_SIZE={world} but {', '.join(missing)} not set: start multi-process runs with "
+                            "torchrun (or accelerate launch), which set them")
+    backend = "nccl" if device.startswith("cuda") else "gloo"
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    if backend == "nccl":
+        torch.cuda.set_device(local_rank)
+    dist.init_process_group(backend=backend)
+    return DistContext(dist.get_rank(), dist.get_world_size(), local_rank, owns_group=True)
 
 
 def make_optimizer(params: list[torch.nn.Parameter], cfg: FinetuneConfig) -> torch.optim.Optimizer:
@@ -134,14 +185,35 @@ def finetune(
     return with ``interrupted=True``; a second signal stops at once (the last checkpoint is kept). Resuming
     reproduces the uninterrupted run bit for bit on the CPU; on a GPU only with deterministic kernels (see
     :mod:`afp.checkpoint`).
+
+    Under ``torchrun`` (``WORLD_SIZE > 1``) every process runs this function: each draws its share of the
+    step's global batch, the gradients are summed over processes before the PCGrad projection (so every
+    rank applies the same update), a stop signal is agreed on each step, and rank 0 alone writes the logs,
+    checkpoints (with every rank's RNG state) and the policy. See docs/distributed.md.
     """
+    ctx = init_distributed(cfg.device)
+    try:
+        return _finetune(cfg, ctx, resume=resume, progress=progress, log=log, stop_after=stop_after)
+    finally:
+        if ctx.owns_group:
+            dist.destroy_process_group()
+
+
+def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: bool, log: Callable[[str], None],
+              stop_after: int | None) -> FinetuneResult:
+    if not ctx.main:
+        log, progress = (lambda m: None), False
     out = Path(cfg.output_dir)
-    with storage_errors(out, "create the output folder"):
-        out.mkdir(parents=True, exist_ok=True)
-    for stale in remove_stale(out):
-        log(f"removed {stale}, left by a checkpoint save that was interrupted")
+    if ctx.main:
+        with storage_errors(out, "create the output folder"):
+            out.mkdir(parents=True, exist_ok=True)
+        for stale in remove_stale(out):
+            log(f"removed {stale}, left by a checkpoint save that was interrupted")
     seed_everything(cfg.seed)
-    device = torch.device(cfg.device)
+    run_device = cfg.device
+    if ctx.active and cfg.device.startswith("cuda"):
+        run_device = f"cuda:{ctx.local_rank}"  # one GPU per process
+    device = torch.device(run_device)
 
     adapter = get_adapter(cfg.adapter)
     meta = load_metadata(cfg.dataset)
@@ -149,7 +221,7 @@ def finetune(
     options = dict(cfg.policy)
     if adapter_info(adapter).checkpoint_format == "lerobot":
         # LeRobot configs carry the device, and their processors move batches there: it must be the run's.
-        options.setdefault("device", cfg.device)
+        options.setdefault("device", run_device)
     policy = (adapter.load_policy(cfg.pretrained, meta, **options) if cfg.pretrained
               else adapter.build_policy(meta, options))
     policy.to(device)
@@ -158,6 +230,12 @@ def finetune(
     if not named:
         raise TrainingError(f"adapter {cfg.adapter!r} reports no trainable parameters")
     params = [p for _, p in named]
+    if ctx.active:
+        with torch.no_grad():
+            for p in params:  # the same seed builds the same weights; rank 0's are made the reference anyway
+                dist.broadcast(p.data, src=0)
+        # Training randomness (dropout, noise) per rank: the same streams on every rank would correlate them.
+        seed_everything(cfg.seed + 7919 * ctx.rank + 1)
     fp = fingerprint(cfg.adapter, named)
     optimizer = make_optimizer(params, cfg)
     scheduler = make_scheduler(optimizer, cfg)
@@ -174,30 +252,42 @@ def finetune(
 
     start = 0
     log_path = out / "log.jsonl"
+    trace_path = out / "ranks" / f"rank{ctx.rank}.jsonl"
     if resume:
         ckpt = latest_checkpoint(out, warn=lambda m: log(f"warning: {m}"))
         if ckpt is None:
             raise CheckpointError(f"--resume: no checkpoint in {out / 'checkpoints'}")
         state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
-                                verified=True)
+                                verified=True, rank=ctx.rank, world_size=ctx.world)
         _check_resume_config(state.config, cfg)
         start = state.step
         projections_total = int(state.extra.get("projections", 0))
         log(f"resumed from {ckpt} at step {start}")
-        rows = [r for r in read_jsonl(log_path) if r.get("step", 0) <= start]
-        atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in rows))
+        if ctx.main:
+            rows = [r for r in read_jsonl(log_path) if r.get("step", 0) <= start]
+            atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in rows))
+        if cfg.rank_trace and trace_path.exists():
+            rows = [r for r in read_jsonl(trace_path) if r.get("step", 0) <= start]
+            atomic_write_text(trace_path, "".join(json.dumps(r) + "\n" for r in rows))
     else:
         if has_checkpoints(out):
             raise CheckpointError(f"{out} already holds checkpoints: pass --resume to continue, or choose a new output_dir")
         projections_total = 0
-        atomic_write_text(log_path, "")
-    atomic_write_text(out / "config.yaml", cfg.to_yaml())
+        if ctx.main:
+            atomic_write_text(log_path, "")
+        if cfg.rank_trace:
+            trace_path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(trace_path, "")
+    if ctx.main:
+        atomic_write_text(out / "config.yaml", cfg.to_yaml())
+    procs = f", {ctx.world} processes" if ctx.active else ""
     log(f"adapter {cfg.adapter}: {sum(p.numel() for p in params):,} trainable parameters "
-        f"({len(named)} tensors), cameras {cameras}, {len(dataset)} frames, masks from "
+        f"({len(named)} tensors), cameras {cameras}, {len(dataset)} frames{procs}, masks from "
         f"{getattr(dataset.source, 'root', dataset.source)}")
 
     loader = DataLoader(
-        StepBatches(dataset, batch_size=cfg.batch_size, seed=cfg.seed, first_step=start, last_step=cfg.steps),
+        ShardedStepBatches(dataset, batch_size=cfg.batch_size, seed=cfg.seed, first_step=start, last_step=cfg.steps,
+                           accum=cfg.grad_accum, rank=ctx.rank, world=ctx.world),
         batch_size=None, shuffle=False, num_workers=cfg.num_workers,
         persistent_workers=False,
         # Its own generator: creating the iterator draws a base seed, which must not consume the global RNG
@@ -209,9 +299,18 @@ def finetune(
     stop = _StopSignals()
 
     def checkpoint(step: int) -> None:
-        save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
-                        config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
-                        keep=cfg.keep_checkpoints)
+        # Collective under torchrun: every rank hands its RNG state to rank 0, which alone writes.
+        states = [rng_state()]
+        if ctx.active:
+            gathered: list[Any] = [None] * ctx.world
+            dist.all_gather_object(gathered, states[0])
+            states = gathered
+        if ctx.main:
+            save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
+                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
+                            keep=cfg.keep_checkpoints, rng_states=states if ctx.active else None)
+        if ctx.active:
+            dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
 
     from rich.progress import (
         BarColumn,
@@ -228,14 +327,15 @@ def finetune(
     step = start
     last_saved = start if resume else -1
     early = False
+    agreed_stop = False  # under torchrun: some rank was signalled (agreed in the step's all-reduce)
     try:
         with stop, bar:
             task = bar.add_task("train", total=cfg.steps, completed=start, adapter=cfg.adapter, stats="")
             t_last = time.perf_counter()
             batches = iter(loader)
-            while stop.signum is None:
+            while not agreed_stop and (ctx.active or stop.signum is None):
                 try:
-                    raw = next(batches)
+                    item = next(batches)
                 except StopIteration:
                     break
                 except Exception:
@@ -243,18 +343,25 @@ def finetune(
                         raise
                     break  # a terminal's Ctrl-C also reaches loader workers; the state after `step` is intact
                 t0 = time.perf_counter()
-                stats = _train_step(adapter, policy, raw, cameras, cfg, named, params, optimizer, scheduler, step, device)
+                stats, agreed_stop = _train_step(adapter, policy, item["micro"], item["indices"], cameras, cfg, named, params, optimizer,
+                                                 scheduler, step, device, ctx, stop)
                 stats["step_time"] = time.perf_counter() - t0
                 result.projections += int(stats.get("projected", 0) or 0)
                 window.add(**stats)
                 step += 1
+                if cfg.rank_trace:
+                    with trace_path.open("a") as f:
+                        f.write(json.dumps({"step": step, "rank": ctx.rank, "world": ctx.world, "pid": os.getpid(),
+                                            "indices": item["indices"], "projected": stats.get("projected"),
+                                            "cosine": stats.get("cosine"), "action_loss": stats["action_loss"]}) + "\n")
                 if step == start + 1:
                     result.first = {k: v for k, v in stats.items() if isinstance(v, float)}
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     row = _log_row(step, window, result.projections, scheduler, time.perf_counter() - t_last)
                     t_last = time.perf_counter()
-                    with log_path.open("a") as f:
-                        f.write(json.dumps(row) + "\n")
+                    if ctx.main:
+                        with log_path.open("a") as f:
+                            f.write(json.dumps(row) + "\n")
                     result.last = {k: v for k, v in row.items() if isinstance(v, float)}
                     window = _Window()
                     bar.update(task, stats=_bar_text(row))
@@ -266,15 +373,22 @@ def finetune(
                     early = True
                     break
             result.stop_signal = stop.signum
-            result.interrupted = early or (stop.signum is not None and step < cfg.steps)
+            stopped = agreed_stop or stop.signum is not None
+            result.interrupted = early or (stopped and step < cfg.steps)
             if result.interrupted and last_saved != step:
                 checkpoint(step)  # a second signal during this save stops at once; the previous one is kept
     finally:
-        plot_curves(read_jsonl(log_path), out / "curves.png", title=f"{cfg.adapter} lam={cfg.afp.lam} mode={cfg.afp.mode}")
+        if ctx.main:
+            plot_curves(read_jsonl(log_path), out / "curves.png",
+                        title=f"{cfg.adapter} lam={cfg.afp.lam} mode={cfg.afp.mode}")
     result.steps_done = step
     if result.interrupted:
-        why = f" by {signal.Signals(result.stop_signal).name}" if result.stop_signal is not None else ""
+        sig = result.stop_signal
+        why = f" by {signal.Signals(sig).name}" if sig is not None else (" by a signal to another process"
+                                                                         if agreed_stop else "")
         log(f"stopped{why} at step {step}; checkpoint saved. Resume with: afp finetune --resume --output-dir {out} ...")
+        return result
+    if not ctx.main:
         return result
     policy.eval()
     policy_dir = out / "policy"
@@ -283,7 +397,7 @@ def finetune(
     atomic_write_text(out / "summary.json", json.dumps({
         "steps": step, "first": result.first, "last": result.last, "projections": result.projections,
         "projection_rate": result.projections / max(1, step) if cfg.afp.mode == "pcgrad" else None,
-        "policy_dir": str(policy_dir),
+        "policy_dir": str(policy_dir), "processes": ctx.world,
     }, indent=2))
     log(f"done: {step} steps; policy saved in {policy_dir} (native format); curves in {out / 'curves.png'}")
     return result
@@ -324,39 +438,160 @@ class _StopSignals:
         self._restore()
 
 
-def _train_step(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], cameras: list[str], cfg: FinetuneConfig,
-                named: list, params: list, optimizer: torch.optim.Optimizer, scheduler: Any, step: int,
-                device: torch.device) -> dict[str, float]:
-    masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
-    batch = adapter.preprocess(policy, raw)
-    active = cfg.afp.active
-    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
-        out = adapter.forward(policy, batch, capture=cfg.afp.measured)
-    stats: dict[str, float] = {"action_loss": float(out.action_loss.detach())}
-    if not math.isfinite(stats["action_loss"]):
-        raise TrainingError(f"step {step}: action loss is {stats['action_loss']}; stopping (last checkpoint kept)")
-    gl = _grounding_loss(cfg, out, masks) if cfg.afp.measured else None  # monitored only when not active
-    if gl is not None:
-        stats.update(afp_loss=gl.item(), empty_masks=float(gl.n_empty_mask), zero_attention=float(gl.n_zero_attention))
-    if active:
-        try:
-            pc = afp_backward(out.action_loss, gl, named, lam=cfg.afp.lam, mode=cfg.afp.mode)  # type: ignore[arg-type]
-        except FloatingPointError as e:
-            raise TrainingError(f"step {step}: {e}; stopping (last checkpoint kept)") from e
-        if cfg.afp.mode == "pcgrad":
-            stats.update(cosine=pc.cosine, projected=float(pc.projected), g_act_norm=pc.g_act_norm, g_afp_norm=pc.g_afp_norm)
-    else:
-        out.action_loss.backward()
-    for k, v in out.info.items():
-        if isinstance(v, (int, float)) and k not in stats:
-            stats[f"info.{k}"] = float(v)
+def _unique(params: list) -> list[torch.nn.Parameter]:
+    """Parameters that require grad, each once (as :func:`afp.pcgrad.afp_backward` takes them)."""
+    out, seen = [], set()
+    for p in params:
+        if p.requires_grad and id(p) not in seen:
+            seen.add(id(p))
+            out.append(p)
+    return out
+
+
+def _sum_over_ranks(ctx: DistContext, ps: list[torch.Tensor], grads: list[torch.Tensor | None]) -> list[torch.Tensor | None]:
+    """Sum per-parameter gradients over ranks in one flat all-reduce.
+
+    ``None`` counts as zero; a parameter no rank reached stays ``None`` (as in one process, so the
+    optimiser skips it rather than applying weight decay to a zero gradient).
+    """
+    if not ctx.active:
+        return grads
+    flat = torch.cat([(torch.zeros_like(p) if g is None else g).reshape(-1) for p, g in zip(ps, grads)]
+                     + [torch.tensor([0.0 if g is None else 1.0 for g in grads], dtype=ps[0].dtype, device=ps[0].device)])
+    dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+    used = flat[-len(ps):].tolist()
+    out: list[torch.Tensor | None] = []
+    i = 0
+    for p, u in zip(ps, used):
+        out.append(flat[i : i + p.numel()].view_as(p) if u > 0 else None)
+        i += p.numel()
+    return out
+
+
+def _accumulate(acc: list | None, grads: list) -> list:
+    """``acc + grads`` per parameter, out of place (autograd's tensors are never modified)."""
+    if acc is None:
+        return list(grads)
+    return [g if a is None else a if g is None else a + g for a, g in zip(acc, grads)]
+
+
+def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any]], indices: list[list[int]],
+                cameras: list[str],
+                cfg: FinetuneConfig, named: list, params: list, optimizer: torch.optim.Optimizer, scheduler: Any,
+                step: int, device: torch.device, ctx: DistContext, stop: "_StopSignals") -> tuple[dict[str, float], bool]:
+    """One optimiser step over this rank's micro-batches; returns the stats and whether to stop (agreed).
+
+    The update is the one a single process makes on the step's whole batch (``batch_size * grad_accum``
+    samples over all ranks): the action loss is the mean over all of them and L_AFP the mean over all kept
+    samples, so each rank's losses are weighted by its share (local samples / all samples, local kept /
+    all kept) before the gradients are summed over ranks. One-sided PCGrad then runs once, on the summed
+    gradients, so every rank takes the same decision.
+    """
+    n_total = cfg.batch_size * cfg.grad_accum  # samples in the step's global batch (every rank knows it)
+    active, measured = cfg.afp.active, cfg.afp.measured
+    accum = len(micro) > 1
+    ps = _unique(params)
+    # [sum of action losses x samples, sum of L_AFP x kept, kept, empty masks, zero attention, stop, non-finite]
+    local = [0.0] * 7
+    info: dict[str, float] = {}
+    acc_act: list | None = None
+    acc_afp: list | None = None
+    kept: list[tuple[Any, Any, int]] = []  # K=1: (out, grounding loss, local samples) for after the agreement
+    for raw, idx in zip(micro, indices):
+        n_local = len(idx)
+        masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
+        batch = adapter.preprocess(policy, raw)
+        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
+            out = adapter.forward(policy, batch, capture=measured)
+        act = float(out.action_loss.detach())
+        if not math.isfinite(act):
+            if not ctx.active:
+                raise TrainingError(f"step {step}: action loss is {act}; stopping (last checkpoint kept)")
+            local[6] += 1
+        local[0] += act * n_local
+        gl = _grounding_loss(cfg, out, masks) if measured else None  # monitored only when not active
+        if gl is not None:
+            local[1] += gl.item() * gl.n_used
+            local[2] += gl.n_used
+            local[3] += gl.n_empty_mask
+            local[4] += gl.n_zero_attention
+        for k, v in out.info.items():
+            if isinstance(v, (int, float)):
+                info[f"info.{k}"] = info.get(f"info.{k}", 0.0) + float(v) / len(micro)
+        if not accum:
+            kept.append((out, gl, n_local))
+        elif active:  # sums over samples now (the graph is freed); normalised once all counts are known
+            ga = take_grads(out.action_loss * n_local, ps, retain_graph=gl.loss.requires_grad)
+            gf = take_grads(gl.loss * gl.n_used, ps, retain_graph=False)
+            acc_act, acc_afp = _accumulate(acc_act, ga), _accumulate(acc_afp, gf)
+        else:
+            (out.action_loss * (n_local / n_total)).backward()
+    local[5] = float(stop.signum is not None)
+    agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+    if agreed[6] > 0:
+        raise TrainingError(f"step {step}: the action loss is not finite on {int(agreed[6])} micro-batch(es) "
+                            "across processes; stopping (last checkpoint kept)")
+    kept_total = agreed[2]
+    stats: dict[str, float] = {"action_loss": agreed[0] / n_total}
+    if measured:
+        stats.update(afp_loss=agreed[1] / kept_total if kept_total > 0 else 0.0, empty_masks=agreed[3],
+                     zero_attention=agreed[4])
+    if not accum:
+        out, gl, n_local = kept[0]
+        s_act = n_local * ctx.world / n_total  # exactly 1.0 in one process
+        if active:
+            s_afp = gl.n_used * ctx.world / kept_total if kept_total > 0 else 0.0
+            try:  # under torch.distributed afp_backward averages both gradients over ranks before projecting
+                pc = afp_backward(out.action_loss * s_act, gl.loss * s_afp, named, lam=cfg.afp.lam,
+                                  mode=cfg.afp.mode)  # type: ignore[arg-type]
+            except FloatingPointError as e:
+                raise TrainingError(f"step {step}: {e}; stopping (last checkpoint kept)") from e
+            if cfg.afp.mode == "pcgrad":
+                stats.update(cosine=pc.cosine, projected=float(pc.projected), g_act_norm=pc.g_act_norm,
+                             g_afp_norm=pc.g_afp_norm)
+        else:
+            (out.action_loss * (s_act / ctx.world)).backward()
+    elif active:
+        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, n_total, kept_total, cfg, step))
+    if ctx.active and not active:
+        reduced = _sum_over_ranks(ctx, ps, [p.grad for p in ps])
+        for p, g in zip(ps, reduced):
+            p.grad = g
+    for k, v in info.items():
+        stats.setdefault(k, v)
     if cfg.optim.grad_clip is not None:
         gn = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
         stats["grad_norm"] = float(gn)
     optimizer.step()
     scheduler.step()
     optimizer.zero_grad(set_to_none=True)
-    return stats
+    return stats, agreed[5] > 0
+
+
+def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list | None, acc_afp: list | None,
+                         n_total: int, kept_total: float, cfg: FinetuneConfig, step: int) -> dict[str, float]:
+    """Gradient accumulation: PCGrad on the whole step's gradients, from their sums over micro-batches and ranks.
+
+    ``acc_act`` sums the gradients of (action loss x samples), ``acc_afp`` of (L_AFP x kept samples); the
+    step's gradients are ``acc_act / n_total`` and ``acc_afp / kept_total``, which go into the Gramian and the
+    combination as scale factors (no extra pass over the gradients).
+    """
+    g_act = _sum_over_ranks(ctx, ps, acc_act or [None] * len(ps))
+    g_afp = _sum_over_ranks(ctx, ps, acc_afp or [None] * len(ps)) if kept_total > 0 else [None] * len(ps)
+    raw = gramian(g_act, g_afp).tolist()
+    ka = 1.0 / n_total
+    kf = 1.0 / kept_total if kept_total > 0 else 0.0
+    gram = Gram(raw[0] * ka * ka, raw[1] * ka * kf, raw[2] * kf * kf)
+    if not all(math.isfinite(v) for v in gram):
+        raise TrainingError(f"step {step}: the gradients are not finite (|g_act|^2={gram.act_act}, "
+                            f"|g_afp|^2={gram.afp_afp}); stopping (last checkpoint kept)")
+    c_act, c_afp = pcgrad_coefficients(gram, cfg.afp.lam, cfg.afp.mode)  # type: ignore[arg-type]
+    combine(ps, g_act, g_afp, c_act * ka, c_afp * kf, consume=True)
+    if cfg.afp.mode != "pcgrad":
+        return {}
+    denom = math.sqrt(gram.act_act * gram.afp_afp)
+    return {"cosine": gram.act_afp / denom if denom > 0 else 0.0, "projected": float(is_conflict(gram)),
+            "g_act_norm": math.sqrt(gram.act_act), "g_afp_norm": math.sqrt(gram.afp_afp)}
 
 
 def _grounding_loss(cfg: FinetuneConfig, out: Any, masks: dict[str, torch.Tensor]) -> Any:

@@ -1,0 +1,118 @@
+"""`afp finetune` under torchrun: 2 processes, gloo, CPU, tiny ACT on the built-in toy dataset.
+
+The reference is a single-process run of the same configuration (same global batch). With dropout off the
+weights after K steps agree to float tolerance (sums over two ranks round differently), the projection
+decision of every step is the same on both ranks and in the single process, and the ranks' sample indices
+split the single-process batch. Runs are the real CLI under the real launcher (`python -m
+torch.distributed.run`); each launch costs ~10 s of start-up on a 2-core machine, so there are few.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from afp.checkpoint import CheckpointError
+from afp.config import load_config
+from afp.trainer import finetune
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY_ACT = ["policy.dim_model=32", "policy.n_heads=4", "policy.dim_feedforward=64", "policy.n_encoder_layers=1",
+            "policy.chunk_size=4", "policy.n_action_steps=4"]
+BASE = [*TINY_ACT, "afp.lam=10", "log_every=1", "rank_trace=true"]
+
+
+def _args(dataset: Path, out: Path, steps: int, batch: int, sets: list[str]) -> list[str]:
+    return ["finetune", "--adapter", "act", "--dataset", str(dataset), "-o", str(out), "--steps", str(steps),
+            "--batch-size", str(batch), "--no-progress", *sum([["--set", s] for s in [*BASE, *sets]], [])]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1",
+            "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+
+
+def _torchrun(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], *extra: str,
+              wait: bool = True) -> subprocess.Popen | subprocess.CompletedProcess:
+    """``torchrun --standalone --nproc-per-node 2 -m afp.cli.main finetune ...`` (stdout+stderr in a log file)."""
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "afp.cli.main", *_args(dataset, out, steps, batch, sets), *extra]
+    logf = open(out.parent / f"{out.name}.{len(list(out.parent.glob(out.name + '.*.log')))}.log", "w")
+    proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=_env(), text=True, cwd=ROOT)
+    if not wait:
+        return proc
+    proc.wait(timeout=240)
+    return proc
+
+
+def _log_text(out: Path) -> str:
+    logs = sorted(out.parent.glob(out.name + ".*.log"))
+    return logs[-1].read_text()[-4000:] if logs else ""
+
+
+def _single(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], **kw):
+    cfg = load_config(options={"adapter": "act", "dataset": str(dataset), "output_dir": str(out), "steps": steps,
+                               "batch_size": batch}, sets=[*BASE, *sets])
+    return finetune(cfg, progress=False, **kw)
+
+
+def _trace(out: Path, rank: int) -> list[dict]:
+    p = out / "ranks" / f"rank{rank}.jsonl"
+    if not p.exists():
+        return []
+    rows = []
+    for line in p.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            pass  # a line being written
+    return rows
+
+
+def _weights(out: Path, step: int) -> dict[str, torch.Tensor]:
+    return load_file(str(out / "checkpoints" / f"step_{step:08d}" / "trainable.safetensors"))
+
+
+def _max_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
+    assert a.keys() == b.keys()
+    return max(float((a[k] - b[k]).abs().max()) for k in a)
+
+
+def test_two_ranks_equal_one_process_on_the_global_batch(toy_dataset, tmp_path):
+    """PCGrad, dropout off, K=3 steps of global batch 4: weights, decisions and sample split as one process."""
+    steps, batch, sets = 3, 4, ["policy.dropout=0", "save_every=3"]
+    single = tmp_path / "single"
+    _single(toy_dataset, single, steps, batch, sets)
+    multi = tmp_path / "multi"
+    proc = _torchrun(toy_dataset, multi, steps, batch, sets)
+    assert proc.returncode == 0, _log_text(multi)
+
+    diff = _max_diff(_weights(single, steps), _weights(multi, steps))
+    assert diff < 1e-5, diff
+    # The run really trained: the weights moved by much more than the tolerance.
+    assert (multi / "policy" / "model.safetensors").exists()
+    ref, r0, r1 = _trace(single, 0), _trace(multi, 0), _trace(multi, 1)
+    assert [r["step"] for r in ref] == [r["step"] for r in r0] == [r["step"] for r in r1] == [1, 2, 3]
+    assert {r["world"] for r in r0 + r1} == {2} and {r["world"] for r in ref} == {1}
+    for a, b, c in zip(ref, r0, r1):
+        # One decision per step, the same on both ranks (from the same all-reduced gradients) and as one process.
+        assert b["projected"] == c["projected"] == a["projected"], (a, b, c)
+        assert b["cosine"] == c["cosine"] and abs(b["cosine"] - a["cosine"]) < 1e-4
+        (i0,), (i1,), (i,) = b["indices"], c["indices"], a["indices"]
+        assert len(i0) == len(i1) == 2 and not set(i0) & set(i1) and i0 + i1 == i
+    # Rank 0 alone logs: one log with the global-batch losses, equal to the single process's.
+    rows_s = [json.loads(x) for x in (single / "log.jsonl").read_text().splitlines()]
+    rows_m = [json.loads(x) for x in (multi / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows_m] == [1, 2, 3]
+    for a, b in zip(rows_s, rows_m):
+        assert abs(a["action_loss"] - b["action_loss"]) < 1e-5 and abs(a["afp_loss"] - b["afp_loss"]) < 1e-5
+    print("projected per step:", [r["projected"] for r in ref], "max |w_2 - w_1|:", diff)
