@@ -483,16 +483,20 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
 
     The update is the one a single process makes on the step's whole batch (``batch_size * grad_accum``
     samples over all ranks): the action loss is the mean over all of them and L_AFP the mean over all kept
-    samples, so each rank's losses are weighted by its share (local samples / all samples, local kept /
-    all kept) before the gradients are summed over ranks. One-sided PCGrad then runs once, on the summed
+    samples, so each rank's losses are weighted by its share (local weight / all weight, local kept / all
+    kept) before the gradients are summed over ranks. The action loss's weight is the count the policy's
+    loss divides by: ``out.info["loss_weight"]`` when the adapter reports it, else the samples (exact for
+    losses that are a plain mean over samples). One-sided PCGrad then runs once, on the summed
     gradients, so every rank takes the same decision.
     """
-    n_total = cfg.batch_size * cfg.grad_accum  # samples in the step's global batch (every rank knows it)
     active, measured = cfg.afp.active, cfg.afp.measured
     accum = len(micro) > 1
     ps = _unique(params)
-    # [sum of action losses x samples, sum of L_AFP x kept, kept, empty masks, zero attention, stop, non-finite]
-    local = [0.0] * 7
+    # [sum of action loss x weight, sum of L_AFP x kept, kept, empty masks, zero attention, stop, non-finite,
+    #  action-loss weight]. The weight is what the policy's loss averages over: info["loss_weight"] when the
+    #  adapter reports it (e.g. ACT divides by its non-padded action entries), else the samples.
+    local = [0.0] * 8
+    weights: list[float] = []
     info: dict[str, float] = {}
     acc_act: list | None = None
     acc_afp: list | None = None
@@ -508,7 +512,10 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
             if not ctx.active:
                 raise TrainingError(f"step {step}: action loss is {act}; stopping (last checkpoint kept)")
             local[6] += 1
-        local[0] += act * n_local
+        weight = float(out.info.get("loss_weight", n_local))
+        weights.append(weight)
+        local[0] += act * weight
+        local[7] += weight
         gl = _grounding_loss(cfg, out, masks) if measured else None  # monitored only when not active
         if gl is not None:
             local[1] += gl.item() * gl.n_used
@@ -521,24 +528,27 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
         if not accum:
             kept.append((out, gl, n_local))
         elif active:  # sums over samples now (the graph is freed); normalised once all counts are known
-            ga = take_grads(out.action_loss * n_local, ps, retain_graph=gl.loss.requires_grad)
+            ga = take_grads(out.action_loss * weight, ps, retain_graph=gl.loss.requires_grad)
             gf = take_grads(gl.loss * gl.n_used, ps, retain_graph=False)
             acc_act, acc_afp = _accumulate(acc_act, ga), _accumulate(acc_afp, gf)
         else:
-            (out.action_loss * (n_local / n_total)).backward()
+            kept.append((out, gl, n_local))
     local[5] = float(stop.signum is not None)
     agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
     if agreed[6] > 0:
         raise TrainingError(f"step {step}: the action loss is not finite on {int(agreed[6])} micro-batch(es) "
                             "across processes; stopping (last checkpoint kept)")
-    kept_total = agreed[2]
-    stats: dict[str, float] = {"action_loss": agreed[0] / n_total}
+    kept_total, w_total = agreed[2], agreed[7]
+    stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
     if measured:
         stats.update(afp_loss=agreed[1] / kept_total if kept_total > 0 else 0.0, empty_masks=agreed[3],
                      zero_attention=agreed[4])
-    if not accum:
+    if accum and not active:
+        for (out, _, _), weight in zip(kept, weights):
+            (out.action_loss * (weight / w_total)).backward()
+    elif not accum:
         out, gl, n_local = kept[0]
-        s_act = n_local * ctx.world / n_total  # exactly 1.0 in one process
+        s_act = weights[0] * ctx.world / w_total  # exactly 1.0 in one process
         if active:
             s_afp = gl.n_used * ctx.world / kept_total if kept_total > 0 else 0.0
             try:  # under torch.distributed afp_backward averages both gradients over ranks before projecting
@@ -552,7 +562,7 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
         else:
             (out.action_loss * (s_act / ctx.world)).backward()
     elif active:
-        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, n_total, kept_total, cfg, step))
+        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, w_total, kept_total, cfg, step))
     if ctx.active and not active:
         reduced = _sum_over_ranks(ctx, ps, [p.grad for p in ps])
         for p, g in zip(ps, reduced):
@@ -569,11 +579,11 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
 
 
 def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list | None, acc_afp: list | None,
-                         n_total: int, kept_total: float, cfg: FinetuneConfig, step: int) -> dict[str, float]:
+                         n_total: float, kept_total: float, cfg: FinetuneConfig, step: int) -> dict[str, float]:
     """Gradient accumulation: PCGrad on the whole step's gradients, from their sums over micro-batches and ranks.
 
-    ``acc_act`` sums the gradients of (action loss x samples), ``acc_afp`` of (L_AFP x kept samples); the
-    step's gradients are ``acc_act / n_total`` and ``acc_afp / kept_total``, which go into the Gramian and the
+    ``acc_act`` sums the gradients of (action loss x its weight), ``acc_afp`` of (L_AFP x kept samples); the
+    step's gradients are ``acc_act / n_total`` (``n_total``: the summed weights) and ``acc_afp / kept_total``, which go into the Gramian and the
     combination as scale factors (no extra pass over the gradients).
     """
     g_act = _sum_over_ranks(ctx, ps, acc_act or [None] * len(ps))
