@@ -125,3 +125,66 @@ def test_two_ranks_equal_one_process_on_the_global_batch(toy_dataset, tmp_path):
     for a, b in zip(rows_s, rows_m):
         assert abs(a["action_loss"] - b["action_loss"]) < 1e-5 and abs(a["afp_loss"] - b["afp_loss"]) < 1e-5
     print("projected per step:", [r["projected"] for r in ref], "cosines:", [r["cosine"] for r in ref])
+
+
+def test_grad_accum_two_equals_a_twice_larger_batch(toy_dataset, tmp_path):
+    """grad_accum=2 on batch 2 is the update of batch 4 (same samples; PCGrad on the whole step's gradients)."""
+    big, acc = tmp_path / "big", tmp_path / "accum"
+    _single(toy_dataset, big, 3, 4, ["policy.dropout=0", "save_every=3"])
+    _single(toy_dataset, acc, 3, 2, ["policy.dropout=0", "save_every=3", "grad_accum=2"])
+    diff = _max_diff(_weights(big, 3), _weights(acc, 3))
+    print("grad_accum=2 vs batch x2, max |dw|:", diff)
+    assert diff < 1e-5, diff
+    for a, b in zip(_trace(big, 0), _trace(acc, 0)):
+        assert b["indices"] == [a["indices"][0][:2], a["indices"][0][2:]]
+        assert a["projected"] == b["projected"] and abs(a["cosine"] - b["cosine"]) < 1e-4
+
+
+def _wait(cond, proc: subprocess.Popen, timeout: float = 240) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        assert proc.poll() is None, f"the run ended (rc {proc.returncode}) before the moment to interrupt it"
+        assert time.monotonic() - t0 < timeout, "timed out waiting for the run"
+        time.sleep(0.02)
+
+
+def test_kill_one_rank_then_resume_continues_from_the_last_checkpoint(toy_dataset, tmp_path):
+    """Dropout on, grad_accum=2: SIGKILL rank 1 mid-run, SIGTERM rank 1 alone after a resume (the stop is
+    agreed, both ranks save at the same step), resume to the end: bit-identical to the uninterrupted 2-rank run
+    (so each rank's RNG state came back from the checkpoint), and a 1-process resume is refused."""
+    steps, batch = 8, 2
+    sets = ["save_every=2", "grad_accum=2", "optim.lr=0.001"]  # dropout stays on (ACT's default 0.1)
+    ref = tmp_path / "ref"
+    proc = _torchrun(toy_dataset, ref, steps, batch, sets)
+    assert proc.returncode == 0, _log_text(ref)
+
+    out = tmp_path / "run"
+    proc = _torchrun(toy_dataset, out, steps, batch, sets, wait=False)
+    _wait(lambda: len(_trace(out, 1)) >= 3, proc)  # past the step-2 checkpoint
+    os.kill(_trace(out, 1)[-1]["pid"], signal.SIGKILL)
+    assert proc.wait(timeout=120) != 0
+    killed_at = len(_trace(out, 1))
+    assert killed_at < steps, "the run finished before the kill"
+
+    with pytest.raises(CheckpointError, match="written by 2 process"):
+        _single(toy_dataset, out, steps, batch, sets, resume=True)
+
+    old_pid = _trace(out, 1)[-1]["pid"]
+    proc = _torchrun(toy_dataset, out, steps, batch, sets, "--resume", wait=False)
+    resumed = json.loads((out / "checkpoints" / (out / "checkpoints" / "latest").read_text() / "state.json").read_text())
+    _wait(lambda: bool(_trace(out, 1)) and _trace(out, 1)[-1]["pid"] != old_pid
+          and _trace(out, 1)[-1]["step"] > resumed["step"], proc)
+    os.kill(_trace(out, 1)[-1]["pid"], signal.SIGTERM)  # rank 1 only
+    proc.wait(timeout=120)
+    log = _log_text(out)
+    assert "stopped by a signal to another process" in log, log
+    stopped = json.loads((out / "checkpoints" / (out / "checkpoints" / "latest").read_text() / "state.json").read_text())
+    assert stopped["world_size"] == 2 and stopped["step"] == _trace(out, 0)[-1]["step"] == _trace(out, 1)[-1]["step"]
+
+    proc = _torchrun(toy_dataset, out, steps, batch, sets, "--resume")
+    assert proc.returncode == 0, _log_text(out)
+    a, b = _weights(ref, steps), _weights(out, steps)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), f"killed at step {killed_at}, stopped at {stopped['step']}: {k} differs"
+    assert [r["step"] for r in _trace(out, 0)] == list(range(1, steps + 1))
