@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -26,7 +27,7 @@ def finetune_cmd(
     output_dir: Annotated[Optional[Path], out_option("Run folder (checkpoints, logs, policy).", "--output-dir")] = None,
     pretrained: Annotated[Optional[str], typer.Option("--pretrained", help="Pretrained policy folder or hub id.")] = None,
     steps: Annotated[Optional[int], typer.Option("--steps", help="Total optimisation steps.")] = None,
-    batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Batch size.")] = None,
+    batch_size: Annotated[Optional[int], typer.Option("--batch-size", help="Batch size of one forward pass, over all processes together.")] = None,
     seed: Annotated[Optional[int], seed_option("Random seed (data order, init, dropout).")] = None,
     device: OptionalDeviceOpt = None,
     set_: Annotated[Optional[list[str]], set_option("Override any field: afp.lam=0.5, policy.dim_model=64.")] = None,
@@ -48,8 +49,9 @@ def finetune_cmd(
                "pretrained": pretrained, "steps": steps, "batch_size": batch_size, "seed": seed, "device": device}
     saved = (output_dir / "config.yaml") if (resume and output_dir and config is None) else None
     cfg = load_config(config or (saved if saved and saved.exists() else None), options=options, sets=set_ or [])
-    console.print("[bold]configuration[/bold]")
-    console.print(Syntax(cfg.to_yaml(), "yaml"))
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 alone prints (and logs)
+        console.print("[bold]configuration[/bold]")
+        console.print(Syntax(cfg.to_yaml(), "yaml"))
     result = finetune(cfg, resume=resume, progress=not no_progress, log=lambda m: console.print(m))
     if result.interrupted:
         raise typer.Exit(130)
