@@ -344,7 +344,9 @@ def sdpa_probe_attention(
         # A row with no allowed key has no distribution; let it see every key, then zero its output (no NaN).
         keep = keep | ~row_ok[..., None]
         if bias is None:
-            attn_mask = keep
+            # One additive mask for every chunk: a boolean one is converted (and saved) by the kernel per call.
+            zero = torch.zeros((), dtype=q.dtype, device=q.device)
+            attn_mask = torch.where(keep, zero, torch.full((), float("-inf"), dtype=q.dtype, device=q.device))
         else:
             attn_mask = torch.where(keep, torch.where(torch.isfinite(bias), bias, 0.0), float("-inf")).to(q.dtype)
         valid_rows = row_ok.all(dim=1)
