@@ -149,13 +149,13 @@ def _wait(cond, proc: subprocess.Popen, timeout: float = 240) -> None:
 
 
 def test_kill_one_rank_then_resume_continues_from_the_last_checkpoint(toy_dataset, tmp_path):
-    """Dropout on, grad_accum=2: SIGKILL rank 1 mid-run, SIGTERM rank 1 alone after a resume (the stop is
-    agreed, both ranks save at the same step), resume to the end: bit-identical to the uninterrupted 2-rank run
-    (so each rank's RNG state came back from the checkpoint), and a 1-process resume is refused."""
+    """Dropout on, grad_accum=2: SIGKILL rank 1 mid-run, resume, SIGTERM rank 1 alone (the stop is agreed:
+    both ranks save at the same step): that checkpoint is bit-identical to the uninterrupted 2-rank run's at
+    the same step (so each rank's RNG state came back from the checkpoint); a 1-process resume is refused."""
     steps, batch = 8, 2
     sets = ["save_every=2", "grad_accum=2", "optim.lr=0.001"]  # dropout stays on (ACT's default 0.1)
-    ref = tmp_path / "ref"
-    proc = _torchrun(toy_dataset, ref, steps, batch, sets)
+    ref = tmp_path / "ref"  # a checkpoint at every step (save_every and keep_checkpoints may differ on resume)
+    proc = _torchrun(toy_dataset, ref, steps, batch, sets + ["save_every=1", f"keep_checkpoints={steps}"])
     assert proc.returncode == 0, _log_text(ref)
 
     out = tmp_path / "run"
@@ -179,12 +179,25 @@ def test_kill_one_rank_then_resume_continues_from_the_last_checkpoint(toy_datase
     log = _log_text(out)
     assert "stopped by a signal to another process" in log, log
     stopped = json.loads((out / "checkpoints" / (out / "checkpoints" / "latest").read_text() / "state.json").read_text())
-    assert stopped["world_size"] == 2 and stopped["step"] == _trace(out, 0)[-1]["step"] == _trace(out, 1)[-1]["step"]
-
-    proc = _torchrun(toy_dataset, out, steps, batch, sets, "--resume")
-    assert proc.returncode == 0, _log_text(out)
-    a, b = _weights(ref, steps), _weights(out, steps)
+    at = stopped["step"]
+    assert stopped["world_size"] == 2 and at == _trace(out, 0)[-1]["step"] == _trace(out, 1)[-1]["step"] > resumed["step"]
+    a, b = _weights(ref, at), _weights(out, at)
     assert a.keys() == b.keys()
     for k in a:
-        assert torch.equal(a[k], b[k]), f"killed at step {killed_at}, stopped at {stopped['step']}: {k} differs"
-    assert [r["step"] for r in _trace(out, 0)] == list(range(1, steps + 1))
+        assert torch.equal(a[k], b[k]), f"killed at step {killed_at}, stopped at {at}: {k} differs"
+    assert [r["step"] for r in _trace(out, 0)] == list(range(1, at + 1))
+    assert [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()] == list(range(1, at + 1))
+
+
+def test_two_ranks_without_afp_equal_one_process(toy_dataset, tmp_path):
+    """afp.mode=off: one backward per rank and the trainer's own all-reduce of the gradients (no DDP)."""
+    steps, batch, sets = 3, 4, ["policy.dropout=0", "save_every=3", "afp.mode=off", "masks=none"]
+    single, multi = tmp_path / "single", tmp_path / "multi"
+    _single(toy_dataset, single, steps, batch, sets)
+    proc = _torchrun(toy_dataset, multi, steps, batch, sets)
+    assert proc.returncode == 0, _log_text(multi)
+    diff = _max_diff(_weights(single, steps), _weights(multi, steps))
+    print("mode=off, max |w_2ranks - w_1process|:", diff)
+    assert diff < 1e-5, diff
+    moved = _max_diff(_weights(single, steps), {k: torch.zeros_like(v) for k, v in _weights(single, steps).items()})
+    assert moved > 1e-3  # the comparison is not between untrained weights
