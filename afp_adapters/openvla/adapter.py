@@ -375,7 +375,7 @@ class OpenVLAAdapter(AdapterBase):
 
     def saved_state(self, policy: nn.Module) -> Mapping[str, torch.Tensor]:
         """The native loader merges a saved LoRA folder into full weights: that is what a reload holds."""
-        return self._merged_copy(policy).state_dict()
+        return self._copy_without_lora(policy, "merge_and_unload").state_dict()
 
     @staticmethod
     def _copy_without_lora(policy: nn.Module, peft_call: str) -> nn.Module:
