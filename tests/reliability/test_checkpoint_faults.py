@@ -134,7 +134,7 @@ def test_stale_temps_are_removed_and_a_corrupt_latest_falls_back(toy_dataset, tm
     assert "falling back to step_00000002" in text and "resumed from" in text and "at step 2" in text
     assert res.steps_done == STEPS
     assert not [p.name for p in ckpts.iterdir() if p.name.startswith(".")]
-    assert sorted(p.name for p in ckpts.iterdir()) == ["latest", "step_00000004", "step_00000006"]
+    assert sorted(p.name for p in ckpts.iterdir()) == ["latest", f"step_{STEPS - 2:08d}", f"step_{STEPS:08d}"]
 
 
 def _linear_checkpoints(run: Path, steps: list[int]) -> tuple[list, torch.optim.Optimizer]:

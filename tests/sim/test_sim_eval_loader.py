@@ -23,8 +23,8 @@ class _Declares:
     def describe(self, policy: Any = None) -> Any:
         if not self.typed:  # protocol v1: a plain dict, converted by afp.protocol.adapter_info
             return {"policy": "example.V1Policy", "checkpoint_format": self.fmt}
-        if self.fmt == "invalid":  # a field AdapterInfo types differently: not a valid card
-            return {"policy": "example.Bad", "checkpoint_format": "lerobot", "tokens_per_camera": 256}
+        if self.fmt == "invalid":  # a name that is not a string: no valid card can be made from it
+            return {"policy": "example.Bad", "checkpoint_format": "lerobot", "name": 256}
         return AdapterInfo(name=self.name, policy_class="example.Policy", attention="-", query_rows="-", layers="-",
                            checkpoint_format=self.fmt)
 
@@ -61,5 +61,5 @@ def test_other_formats_and_unknown_names_are_refused_naming_the_lerobot_adapters
     assert "bad-card" not in listed
     with pytest.raises(EvalError, match="unknown adapter 'nope'.*adapters with LeRobot checkpoints: .*pi0"):
         loader_for_adapter("nope")
-    with pytest.raises(EvalError, match="'bad-card' does not describe itself with a valid AdapterInfo.*tokens_per_camera"):
+    with pytest.raises(EvalError, match="'bad-card' does not describe itself with a valid AdapterInfo.*name"):
         loader_for_adapter("bad-card")
