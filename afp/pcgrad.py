@@ -103,6 +103,16 @@ def _block_dot(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 _SMALL_BLOCK = 1 << 16  # elements: blocks below this are concatenated and reduced together
 
 
+def _add_gram_terms(terms: list[list[torch.Tensor]], a: torch.Tensor | None, f: torch.Tensor | None) -> None:
+    """Append one block's ``<a,a>``, ``<a,f>``, ``<f,f>`` (those both sides of which exist) to the Gramian's terms."""
+    if a is not None:
+        terms[0].append(_block_dot(a, a))
+    if f is not None:
+        terms[2].append(_block_dot(f, f))
+    if a is not None and f is not None:
+        terms[1].append(_block_dot(a, f))
+
+
 def gramian(g_act: Grads, g_afp: Grads) -> torch.Tensor:
     """``[|g_act|^2, g_act . g_afp, |g_afp|^2]`` over all blocks: a float64 tensor on the gradients' device.
 
@@ -130,21 +140,9 @@ def gramian(g_act: Grads, g_afp: Grads) -> torch.Tensor:
             if f is not None:
                 gf.append(f.reshape(-1))
             continue
-        if a is not None:
-            terms[0].append(_block_dot(a, a))
-        if f is not None:
-            terms[2].append(_block_dot(f, f))
-        if a is not None and f is not None:
-            terms[1].append(_block_dot(a, f))
+        _add_gram_terms(terms, a, f)
     for ga, gf in groups.values():
-        a_cat = torch.cat(ga) if ga else None
-        f_cat = torch.cat(gf) if gf else None
-        if a_cat is not None:
-            terms[0].append(_block_dot(a_cat, a_cat))
-        if f_cat is not None:
-            terms[2].append(_block_dot(f_cat, f_cat))
-        if a_cat is not None and f_cat is not None:
-            terms[1].append(_block_dot(a_cat, f_cat))
+        _add_gram_terms(terms, torch.cat(ga) if ga else None, torch.cat(gf) if gf else None)
     zero = torch.zeros((), dtype=torch.float64, device=device)
     return torch.stack([torch.stack(t).sum() if t else zero for t in terms])
 
