@@ -30,7 +30,7 @@ from afp.errors import OutputExistsError, UserError
 from afp.mask_store import MaskStore, MaskStoreError
 from afp.masker.checkpoint import MODEL_FILE, MaskerCheckpointError, checkpoint_dir, load_masker
 from afp.masker.data import resize_short_side, window_indices
-from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot
+from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot, read_frame
 from afp.masker.text import CachedTextEncoder, build_text_encoder
 
 
@@ -107,7 +107,7 @@ class MaskPredictor:
 def _episode_frames(dataset, start: int, stop: int, keys: list[str]) -> dict[str, torch.Tensor]:
     cols: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     for i in range(start, stop):
-        item = dataset[i]
+        item = read_frame(dataset, i)
         for k in keys:
             cols[k].append(item[k].float())
     return {k: torch.stack(v) for k, v in cols.items()}

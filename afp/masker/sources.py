@@ -137,6 +137,25 @@ def _quiet_lerobot() -> None:
         pass
 
 
+def _brief(e: BaseException) -> str:
+    """An exception as one short line, for messages that quote a library's error."""
+    text = " ".join(str(e).split())
+    return f"{type(e).__name__}: {text[:300]}"
+
+
+def read_frame(dataset, idx: int):
+    """``dataset[idx]``, with a failure to read or decode it (a truncated parquet or video file) as a
+    :class:`DataSourceError` naming the frame and the fix."""
+    try:
+        return dataset[idx]
+    except (DataSourceError, KeyboardInterrupt):
+        raise
+    except Exception as e:  # noqa: BLE001 - pyarrow, pyav and LeRobot raise many types for damaged files
+        root = getattr(dataset, "root", "the dataset")
+        raise DataSourceError(f"could not read frame {idx} of {root} ({_brief(e)}); a parquet or video file of "
+                              "the dataset may be truncated or corrupt: re-download or re-create it") from e
+
+
 def is_lerobot_dataset(root: str | Path) -> bool:
     return (Path(root) / "meta" / "info.json").is_file()
 
@@ -150,9 +169,16 @@ def open_lerobot(root: str | Path, repo_id: str | None = None):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = Path(root)
+    if not root.exists():
+        raise DataSourceError(f"dataset {root} does not exist; pass --dataset the folder of a LeRobot v3 dataset")
     if not is_lerobot_dataset(root):
-        raise DataSourceError(f"{root} is not a LeRobot v3 dataset (no meta/info.json)")
-    return LeRobotDataset(repo_id or f"local/{root.name}", root=root, video_backend="pyav")
+        raise DataSourceError(f"{root} is not a LeRobot v3 dataset (no meta/info.json); pass --dataset the folder "
+                              "of a LeRobot v3 dataset")
+    try:
+        return LeRobotDataset(repo_id or f"local/{root.name}", root=root, video_backend="pyav")
+    except Exception as e:  # noqa: BLE001 - LeRobot/pyarrow raise many types for a damaged dataset
+        raise DataSourceError(f"could not open the LeRobot dataset {root} ({_brief(e)}); "
+                              "a metadata or parquet file may be truncated or corrupt: re-download or re-create it") from e
 
 
 class LeRobotFrames:
@@ -167,7 +193,7 @@ class LeRobotFrames:
         if idx in self._cache:
             self._cache.move_to_end(idx)
             return self._cache[idx]
-        item = self.dataset[idx]
+        item = read_frame(self.dataset, idx)
         self._cache[idx] = item
         if len(self._cache) > self._size:
             self._cache.popitem(last=False)
@@ -220,6 +246,10 @@ def read_lerobot(root: str | Path, *, repo_id: str | None = None, mask_store: st
                     mask = store.get(ep, i, cam)
                 else:
                     mask = item[mask_feature_key(cam)].float().reshape(item[mask_feature_key(cam)].shape[-2:])
+                if not bool(torch.isfinite(mask).all()) or not bool(torch.isfinite(img).all()):
+                    what = "mask" if not bool(torch.isfinite(mask).all()) else "image"
+                    raise DataSourceError(f"{root}: episode {ep} frame {i} camera {cam!r}: the {what} contains NaN or inf; "
+                                          "fix or re-create that episode's masks (e.g. afp masks predict --overwrite)")
                 return img, _resize_like(mask.float(), tuple(img.shape[-2:])).clamp(0, 1)
 
             episodes.append(Episode("lerobot", task or cam, f"episode_{ep:06d}/{cam}", stop - start, task, load,

@@ -146,12 +146,15 @@ class CachedTextEncoder:
 
         from safetensors.torch import load_file, safe_open
 
-        with safe_open(str(self._file), "pt") as f:
-            meta = f.metadata() or {}
-        if meta.get("encoder") != self.name:
-            return  # a cache from another encoder: ignore it rather than mix embeddings
-        texts = json.loads(meta.get("texts", "[]"))
-        emb = load_file(str(self._file)).get("embeddings")
+        try:
+            with safe_open(str(self._file), "pt") as f:
+                meta = f.metadata() or {}
+            if meta.get("encoder") != self.name:
+                return  # a cache from another encoder: ignore it rather than mix embeddings
+            texts = json.loads(meta.get("texts", "[]"))
+            emb = load_file(str(self._file)).get("embeddings")
+        except Exception:  # noqa: BLE001 - a damaged cache is only a cache: embed the texts again
+            return
         if emb is not None and emb.shape == (len(texts), self.dim):
             self._cache.update({t: emb[i] for i, t in enumerate(texts)})
 
@@ -163,9 +166,11 @@ class CachedTextEncoder:
         from safetensors.torch import save_file
 
         texts = sorted(self._cache)
-        self._file.parent.mkdir(parents=True, exist_ok=True)
-        save_file({"embeddings": torch.stack([self._cache[t] for t in texts]).contiguous()}, str(self._file),
-                  metadata={"encoder": self.name, "texts": json.dumps(texts)})
+        from afp.atomic import atomic_write_with
+
+        emb = torch.stack([self._cache[t] for t in texts]).contiguous()
+        atomic_write_with(self._file, lambda tmp: save_file({"embeddings": emb}, str(tmp),
+                                                            metadata={"encoder": self.name, "texts": json.dumps(texts)}))
 
     def __len__(self) -> int:
         return len(self._cache)

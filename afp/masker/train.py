@@ -14,6 +14,7 @@ uninterrupted run to ``n``.
 from __future__ import annotations
 
 import json
+import math
 import random
 import shutil
 import time
@@ -24,6 +25,8 @@ from typing import Any, Callable, Iterable, Iterator
 import torch
 import yaml
 
+from afp.atomic import atomic_write_text, atomic_write_with, storage_errors
+from afp.errors import UserError
 from afp.masker.checkpoint import (
     MaskerCheckpointError,
     latest_checkpoint,
@@ -31,6 +34,7 @@ from afp.masker.checkpoint import (
     load_trainer_state,
     load_weights_into,
     read_meta,
+    remove_stale,
     save_checkpoint,
 )
 from afp.masker.config import ConfigError, MaskerConfig, TrainConfig
@@ -44,6 +48,10 @@ from afp.metrics import soft_iou
 LOG_FILE = "log.jsonl"
 CURVES_FILE = "curves.png"
 CONFIG_FILE = "config.yaml"
+
+
+class MaskerTrainingError(UserError, RuntimeError):
+    """Training cannot go on (a non-finite loss); the last checkpoint is kept."""
 
 
 @dataclass
@@ -162,7 +170,12 @@ def plot_curves(log_path: Path, out_png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    rows = []
+    for line in log_path.read_text().splitlines():
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # a row torn by a kill mid-append
+            continue
     tr = [r for r in rows if r.get("kind") == "train"]
     va = [r for r in rows if r.get("kind") == "val" and "soft_iou" in r]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
@@ -183,7 +196,7 @@ def plot_curves(log_path: Path, out_png: Path) -> None:
     if va:
         axes[1].legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(out_png, dpi=100)
+    atomic_write_with(out_png, lambda tmp: fig.savefig(tmp, dpi=100, format="png"))
     plt.close(fig)
 
 
@@ -203,7 +216,7 @@ def _load_data(cfg: TrainConfig) -> tuple[list[Episode], list[Episode]]:
 
 
 def _append_log(path: Path, row: dict[str, Any]) -> None:
-    with path.open("a") as f:
+    with storage_errors(path, "append to"), path.open("a") as f:
         f.write(json.dumps(row) + "\n")
 
 
@@ -211,8 +224,14 @@ def _truncate_log(path: Path, step: int) -> None:
     """Drop log rows written after the checkpoint a run resumes from."""
     if not path.exists():
         return
-    keep = [line for line in path.read_text().splitlines() if line.strip() and json.loads(line).get("step", 0) <= step]
-    path.write_text("".join(line + "\n" for line in keep))
+    keep = []
+    for line in path.read_text().splitlines():
+        try:
+            if line.strip() and json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except (json.JSONDecodeError, AttributeError):  # a row torn by a kill mid-append
+            continue
+    atomic_write_text(path, "".join(line + "\n" for line in keep))
 
 
 def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResult:
@@ -222,7 +241,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
 
     console = console or Console()
     run = Path(cfg.out_dir)
-    run.mkdir(parents=True, exist_ok=True)
+    with storage_errors(run, "create the run folder"):
+        run.mkdir(parents=True, exist_ok=True)
+    for stale in remove_stale(run):
+        console.print(f"removed {stale.name}, left by a checkpoint save that was killed")
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     random.seed(cfg.seed)
@@ -239,7 +261,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
 
     epoch, batch_pos, step = 0, 0, 0
     if resume:
-        ckpt = latest_checkpoint(run)
+        ckpt = latest_checkpoint(run, warn=lambda m: console.print(f"warning: {m}"))
         if ckpt is None:
             raise MaskerCheckpointError(f"--resume: {run} has no checkpoints to resume from")
         meta = read_meta(ckpt)
@@ -255,7 +277,7 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
         console.print(f"resuming from {ckpt} (epoch {epoch}, step {step})")
     elif log_path.exists():
         log_path.unlink()
-    (run / CONFIG_FILE).write_text(yaml.safe_dump(cfg.model_dump(), sort_keys=False))
+    atomic_write_text(run / CONFIG_FILE, yaml.safe_dump(cfg.model_dump(), sort_keys=False))
 
     n_params = count_parameters(model)
     console.print(f"masker: {n_params / 1e6:.2f}M parameters, backbone {model.weights_source}, text encoder "
@@ -319,6 +341,10 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
                 loss, parts = masker_loss(logits, batch["masks"].to(cfg.device), focal_weight=cfg.focal_weight,
                                           dice_weight=cfg.dice_weight, temporal_weight=cfg.temporal_weight,
                                           alpha=cfg.focal_alpha, gamma=cfg.focal_gamma)
+                if not math.isfinite(parts["loss"]):
+                    raise MaskerTrainingError(
+                        f"step {step + 1}: the masker loss is {parts['loss']} (NaN/inf masks or frames in the data, or "
+                        f"a learning rate too high); stopping, the last checkpoint is kept: fix the data or lower --set lr")
                 optim.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.grad_clip > 0:

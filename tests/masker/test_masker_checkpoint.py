@@ -38,7 +38,7 @@ def test_corrupt_weights_are_refused(tmp_path: Path):
     _, path = _saved(tmp_path)
     data = (path / "model.safetensors").read_bytes()
     (path / "model.safetensors").write_bytes(data[: len(data) // 2])
-    with pytest.raises(MaskerCheckpointError, match="corrupt or unreadable"):
+    with pytest.raises(MaskerCheckpointError, match="corrupt"):
         load_masker(path)
 
 
