@@ -103,7 +103,18 @@ class MaskedLeRobotDataset(Dataset):
         except Exception as e:  # noqa: BLE001
             raise DatasetError(f"could not open dataset {dataset!r}: {e}") from e
         self.cameras = [camera_short_name(c) for c in cameras]
+        have = list(self.base.meta.camera_keys)
+        absent = [c for c in cameras if c not in have]
+        if absent:
+            raise DatasetError(
+                f"dataset {dataset!r} has no camera {', '.join(absent)} (it has {have or 'no cameras'}); the policy "
+                "reads these cameras: choose a dataset recorded with them, or configure the policy's cameras to match")
         self.source = resolve_mask_source(dataset, masks, cameras, self.base.meta.features)
+        if isinstance(self.source, MaskStore):
+            try:
+                self.source.check_matches(self._episode_lengths(episodes), cameras)
+            except MaskStoreError as e:
+                raise DatasetError(str(e)) from e
         if self.source is None and require_masks:
             raise DatasetError(
                 f"AFP needs relevance masks but dataset {dataset!r} has neither an '{MASK_STORE_DIRNAME}' store "
@@ -112,6 +123,12 @@ class MaskedLeRobotDataset(Dataset):
             )
         if len(self.base) == 0:
             raise DatasetError(f"dataset {dataset!r} has no frames")
+
+    def _episode_lengths(self, episodes: list[int] | None) -> dict[int, int]:
+        """``{episode_index: frames}`` of the episodes this dataset serves (all, or the ``episodes`` asked for)."""
+        rows = self.base.meta.episodes
+        lengths = {int(ep): int(n) for ep, n in zip(rows["episode_index"], rows["length"])}
+        return {ep: n for ep, n in lengths.items() if episodes is None or ep in set(episodes)}
 
     @property
     def meta(self) -> Any:

@@ -27,7 +27,7 @@ import numpy as np
 
 from afp.constants import MASK_STORE_DIRNAME
 from afp.demo.config import DemoConfig
-from afp.demo.stages import StageRunner
+from afp.demo.stages import DemoStateError, StageRunner
 
 POLICIES = ("direct", "afp")
 SETTINGS = ("id", "ood")
@@ -177,16 +177,20 @@ def machine_facts() -> dict[str, Any]:
 
 def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) every stage, then write ``report.html`` and ``report.json`` into ``out``."""
+    from afp.atomic import atomic_write_text, storage_errors
     from afp.demo.report import build_report
 
-    if fresh and out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "demo_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    if out.exists() and not out.is_dir():
+        raise DemoStateError(f"--out {out} is a file, not a folder; choose another --out")
+    with storage_errors(out, "create the demo folder"):
+        if fresh and out.exists():
+            shutil.rmtree(out)
+        out.mkdir(parents=True, exist_ok=True)
     paths = DemoPaths(out)
     use_masker = cfg.masks == "predicted"
     total = 4 + (2 if use_masker else 0) + 2 + 1 + len(POLICIES) * len(SETTINGS)
-    runner = StageRunner(out, cfg.fingerprint(), total, log=log)
+    runner = StageRunner(out, cfg.fingerprint(), total, log=log)  # refuses another demo's folder first
+    atomic_write_text(out / "demo_config.json", json.dumps(cfg.model_dump(mode="json"), indent=2))
     t_start = time.perf_counter()
     d = cfg.data
     collected = {

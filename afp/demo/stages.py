@@ -4,6 +4,11 @@ Each stage's result (a JSON-able dict) and wall time are written to ``<out>/stag
 finishes. Running the same demo again (same config fingerprint) returns the stored results of finished
 stages at once and runs only the rest; a different config in the same folder is refused, because mixing
 two configurations in one report would misreport both.
+
+The record is written atomically and fsynced (temporary file, fsync, rename, folder fsync) after the
+stage's own outputs, so it never names a stage whose results a power loss could take back; a full disk
+raises :class:`~afp.atomic.DiskFullError` with the previous record intact. Temporaries of a killed write
+are removed when the runner starts.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from afp.atomic import atomic_write_text
+from afp.atomic import atomic_write_text, remove_stale_temps
 from afp.errors import UserError
 
 
@@ -21,10 +26,14 @@ class DemoStateError(UserError, RuntimeError):
     """The output folder belongs to another demo configuration."""
 
 
+STAGES_FILE = "stages.json"
+
+
 class StageRunner:
     def __init__(self, out: Path, fingerprint: str, total: int, log: Callable[[str], None] = print) -> None:
         self.out = out
-        self.path = out / "stages.json"
+        self.path = out / STAGES_FILE
+        remove_stale_temps(out, (f".{STAGES_FILE}.",))
         self.total = total
         self.log = log
         self.index = 0
@@ -32,8 +41,10 @@ class StageRunner:
         if self.path.exists():
             try:
                 saved = json.loads(self.path.read_text())
-            except json.JSONDecodeError as e:
+            except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise DemoStateError(f"{self.path} is corrupt ({e}); delete it or pass --fresh") from e
+            if not isinstance(saved, dict) or not isinstance(saved.get("stages"), dict):
+                raise DemoStateError(f"{self.path} is not a demo stage record; delete it or pass --fresh")
             if saved.get("fingerprint") != fingerprint:
                 raise DemoStateError(
                     f"{out} holds a demo run with another configuration; pass --fresh to start over there, "

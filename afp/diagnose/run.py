@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
+from afp.atomic import atomic_write_text, storage_errors
 from afp.constants import camera_short_name, mask_feature_key
 from afp.data import MaskedLeRobotDataset, load_metadata
 from afp.diagnose import DiagnoseError
@@ -94,14 +95,13 @@ def diagnose(adapter_name: str, policies: dict[str, str], data: dict[str, str], 
     missing = [f"{label}={path}" for label, path in policies.items() if not Path(path).expanduser().exists()]
     if missing:
         raise DiagnoseError(f"no saved policy at {', '.join(missing)}: --policy takes LABEL=DIR of a saved policy")
-    out.mkdir(parents=True, exist_ok=True)
+    metas = {setting: load_metadata(dataset) for setting, dataset in data.items()}  # every dataset readable first
     adapter = get_adapter(adapter_name)
     results: dict[str, dict[str, SettingResult]] = {}
     for label, path in policies.items():
         results[label] = {}
         for setting, dataset in data.items():
-            meta = load_metadata(dataset)
-            policy = adapter.load_policy(path, meta)
+            policy = adapter.load_policy(path, metas[setting])
             log(f"diagnose: policy {label} on {setting} ({dataset})")
             results[label][setting] = score_policy(adapter, policy, dataset, masks=masks, frames=frames, seed=seed,
                                                    batch_size=batch_size, n_examples=n_examples)
@@ -112,8 +112,10 @@ def diagnose(adapter_name: str, policies: dict[str, str], data: dict[str, str], 
                     "interval": "95% Student-t interval of the mean over frames"},
         "results": {p: {s: r.summary() for s, r in per.items()} for p, per in results.items()},
     }
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    with storage_errors(out, "write the diagnosis into"):
+        out.mkdir(parents=True, exist_ok=True)  # only now: a bad input above leaves no output folder behind
     _overlays(results, out / "overlays.png")
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     return report
 
 

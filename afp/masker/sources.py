@@ -92,8 +92,10 @@ def _read_task(*folders: Path) -> str | None:
 def read_paper_layout(root: str | Path) -> list[Episode]:
     """Episodes of ``root/<scenario>/<episode>/{image,alpha[,foreground]}/`` (frames matched by sorted name)."""
     root = Path(root)
+    if not root.exists():
+        raise DataSourceError(f"dataset {root} does not exist; pass --dataset a paper-layout folder or a LeRobot v3 dataset")
     if not root.is_dir():
-        raise DataSourceError(f"{root} is not a folder")
+        raise DataSourceError(f"{root} is not a folder; pass --dataset a paper-layout folder or a LeRobot v3 dataset")
     episodes: list[Episode] = []
     for scen in sorted(p for p in root.iterdir() if p.is_dir()):
         for ep in sorted(p for p in scen.iterdir() if p.is_dir()):

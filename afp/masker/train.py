@@ -241,16 +241,18 @@ def train(cfg: TrainConfig, *, resume: bool = False, console=None) -> TrainResul
 
     console = console or Console()
     run = Path(cfg.out_dir)
-    with storage_errors(run, "create the run folder"):
-        run.mkdir(parents=True, exist_ok=True)
-    for stale in remove_stale(run):
-        console.print(f"removed {stale.name}, left by a checkpoint save that was killed")
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     random.seed(cfg.seed)
     torch.manual_seed(cfg.seed)
 
-    train_eps, val_eps = _load_data(cfg)
+    train_eps, val_eps = _load_data(cfg)  # before the run folder is made: bad data leaves nothing behind
+    if resume and not any((run / "checkpoints").glob("step_*")):
+        raise MaskerCheckpointError(f"--resume: {run} has no checkpoints to resume from; drop --resume to start a new run")
+    with storage_errors(run, "create the run folder"):
+        run.mkdir(parents=True, exist_ok=True)
+    for stale in remove_stale(run):
+        console.print(f"removed {stale.name}, left by a checkpoint save that was killed")
     text = CachedTextEncoder(build_text_encoder(cfg.model.text_encoder), run / "text_cache.safetensors")
     model, mcfg = build_model(cfg.model, text.dim)
     model.to(cfg.device).train()

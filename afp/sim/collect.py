@@ -6,9 +6,12 @@ not kept. Seeds are tried in order ``seed, seed+1, ...`` and the first ``episode
 so the dataset does not depend on how many workers ran.
 
 Resumable: every attempted seed leaves a file in ``<out>.partial/`` (the rendered episode, or a small
-failure marker). Re-running the same command reuses them and only simulates the seeds still missing;
-the LeRobot dataset (``<out>``) and its mask store (``<out>/afp_masks``) are written at the end from that
-cache, which is then removed.
+failure marker), written atomically and fsynced (temporary file, fsync, rename, folder fsync), so a kill
+or power loss leaves whole files or none; temporaries of a killed run are removed when the next starts,
+and a cached episode that cannot be read back is simulated again. Re-running the same command reuses the
+cache and only simulates the seeds still missing; the LeRobot dataset and its mask store
+(``<out>/afp_masks``) are then written into ``.<out>.writing/``, fsynced and renamed onto ``<out>`` in one
+step (an ``--overwrite``\ d old dataset stays until then), and the cache is removed.
 
 Image storage: dtype ``"image"`` (lossless PNG inside the parquet files), not ``"video"``. At 128 px a
 frame is ~20 kB, demonstrations stay small, no video encoder is needed, and masks line up with frames
@@ -19,19 +22,24 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import shutil
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from afp.atomic import atomic_write_text, atomic_write_with, fsync_dir, fsync_tree, remove_stale_temps, storage_errors
 from afp.constants import MASK_STORE_DIRNAME, image_feature_key
 from afp.errors import UserError
 from afp.sim.scene import check_setting
 from afp.sim.tasks import CONTROL_FREQ, TaskSpec, get_task
 
 CACHE_VERSION = 1
+#: What a killed run leaves in the partial cache: the atomic writer's temporaries (and older ``*.tmp.npz``).
+CACHE_STALE_PREFIXES = (".seed_", ".config.json.")
 
 
 class CollectError(UserError, RuntimeError):
@@ -93,12 +101,33 @@ def _cache_paths(cache: Path, seed: int) -> tuple[Path, Path]:
     return cache / f"seed_{seed:07d}.npz", cache / f"seed_{seed:07d}.fail.json"
 
 
+def _cached_episode_ok(path: Path, cameras: Sequence[str]) -> bool:
+    """A cached episode reads back whole (every member's CRC checks) with every array the dataset needs."""
+    want = {"robot_states.npy", "actions.npy"} | {f"{k}__{c}.npy" for c in cameras for k in ("rgb", "mask")}
+    try:
+        with zipfile.ZipFile(path) as z:
+            return want <= set(z.namelist()) and z.testzip() is None
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError):
+        return False
+
+
+def write_cached_episode(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """One seed's arrays as a compressed ``.npz``, written atomically and fsynced."""
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: np.savez would append ".npz" to a temporary's name
+            np.savez_compressed(f, **arrays)
+
+    atomic_write_with(path, write)
+
+
 def attempt_seed(cache: str, config: CollectConfig, seed: int) -> tuple[int, bool, bool]:
     """Simulate (and on success render) one seed into the cache. Returns (seed, success, reused)."""
     cache_dir = Path(cache)
     ok_path, fail_path = _cache_paths(cache_dir, seed)
     if ok_path.exists():
-        return seed, True, True
+        if _cached_episode_ok(ok_path, config.cameras):
+            return seed, True, True
+        ok_path.unlink()  # damaged (e.g. written by an older afp without fsync before a power loss): redo it
     if fail_path.exists():
         return seed, False, True
     from afp.sim.episode import make_env, replay_frames, run_expert
@@ -109,16 +138,15 @@ def attempt_seed(cache: str, config: CollectConfig, seed: int) -> tuple[int, boo
         env = _WORKER_ENV[task.name] = make_env(task)
     rec = run_expert(env, task, seed, config.setting)
     if not rec.success:
-        fail_path.write_text(json.dumps({"seed": seed, "steps": len(rec.actions), "last_phase": rec.phases[-1] if rec.phases else None}))
+        atomic_write_text(fail_path, json.dumps({"seed": seed, "steps": len(rec.actions),
+                                                 "last_phase": rec.phases[-1] if rec.phases else None}))
         return seed, False, False
     rgb, masks = replay_frames(env, rec, config.cameras, config.size, masks=True)
     arrays = {"robot_states": rec.robot_states, "actions": rec.actions}
     for c in config.cameras:
         arrays[f"rgb__{c}"] = rgb[c]
         arrays[f"mask__{c}"] = masks[c].astype(np.float16)
-    tmp = ok_path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(ok_path)
+    write_cached_episode(ok_path, arrays)
     return seed, True, False
 
 
@@ -128,19 +156,34 @@ def _attempt_star(args) -> tuple[int, bool, bool]:
 
 # -- main side -----------------------------------------------------------------------------------------
 def _prepare_cache(out: Path, config: CollectConfig) -> Path:
-    cache = out.with_name(out.name + ".partial")
-    cache.mkdir(parents=True, exist_ok=True)
+    cache = cache_dir(out)
     key_path = cache / "config.json"
     if key_path.exists():
-        known = json.loads(key_path.read_text())
+        try:
+            known = json.loads(key_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            known = None
         if known != config.cache_key():
-            raise CollectError(
-                f"{cache} holds a partial collection for {known}, not {config.cache_key()}; "
-                "delete it or choose another --out"
-            )
-    else:
-        key_path.write_text(json.dumps(config.cache_key(), indent=2))
+            what = f"a partial collection for {known}" if known is not None else "an unreadable config.json"
+            raise CollectError(f"{cache} holds {what}, not {config.cache_key()}; delete it or choose another --out")
+    with storage_errors(cache, "write the partial cache"):
+        cache.mkdir(parents=True, exist_ok=True)
+        remove_stale_temps(cache, CACHE_STALE_PREFIXES)
+        for old in cache.glob("*.tmp.npz"):  # the temporaries of afp versions before the atomic writer
+            old.unlink(missing_ok=True)
+        if not key_path.exists():
+            atomic_write_text(key_path, json.dumps(config.cache_key(), indent=2))
     return cache
+
+
+def cache_dir(out: Path) -> Path:
+    """``<out>.partial``: the per-seed cache of a collection into ``out``."""
+    return out.with_name(out.name + ".partial")
+
+
+def _writing_dir(out: Path) -> Path:
+    """Where the dataset is assembled before one rename moves it onto ``out``."""
+    return out.with_name(f".{out.name}.writing")
 
 
 def _iterate_attempts(cache: Path, config: CollectConfig, workers: int) -> Iterator[tuple[int, bool, bool]]:
@@ -180,10 +223,13 @@ def collect(
         raise CollectError(f"unknown camera(s) {unknown} for task {task.name}; known: {list(_known_cameras(task))}")
     config = CollectConfig(task.name, config.episodes, setting, tuple(config.cameras), config.size, config.seed, config.max_attempts)
     out = Path(out)
-    if out.exists():
-        if not overwrite:
-            raise CollectError(f"{out} already exists; pass --overwrite to replace it (a cached partial run in {out.name}.partial is kept)")
-        shutil.rmtree(out)
+    if out.exists() and not overwrite:
+        raise CollectError(f"{out} already exists; pass --overwrite to replace it (a cached partial run in {out.name}.partial is kept)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise CollectError(f"cannot write {out}: {parent} is a file, not a folder; choose another --out")
+            break
     from afp.extras import require_package
 
     require_package("lerobot", "lerobot")  # fail before simulating, not after
@@ -207,13 +253,31 @@ def collect(
             f"(seeds {config.seed}..{config.seed + len(attempted) - 1}); the expert fails too often on {task.name} "
             f"({setting}). Raise --max-attempts; finished seeds stay cached in {cache}"
         )
-    frames = _write_dataset(task, config, cache, kept, out, repo_id or f"afp-sim/{task.name}_{setting}")
+    writing = _writing_dir(out)
+    with storage_errors(writing, "write the dataset"):
+        if writing.exists():
+            shutil.rmtree(writing)  # left by a run killed while writing the dataset
+        try:
+            frames = _write_dataset(task, config, cache, kept, writing, repo_id or f"afp-sim/{task.name}_{setting}")
+        except BaseException:
+            shutil.rmtree(writing, ignore_errors=True)  # the cache stays: a rerun writes the dataset again
+            raise
     report = CollectReport(
         out=str(out), task=task.name, setting=setting, episodes=len(kept), frames=frames, failures=len(failed),
         attempted_seeds=attempted, kept_seeds=kept, failed_seeds=failed, reused_from_cache=reused,
         cameras=list(config.cameras), size=config.size, instruction=task.instruction,
     )  # fmt: skip
-    (out / "afp_sim.json").write_text(json.dumps(asdict(report), indent=2))
+    with storage_errors(writing, "write the dataset"):
+        try:
+            (writing / "afp_sim.json").write_text(json.dumps(asdict(report), indent=2))
+            fsync_tree(writing)
+        except BaseException:
+            shutil.rmtree(writing, ignore_errors=True)
+            raise
+        if out.exists():
+            shutil.rmtree(out)  # --overwrite: the old dataset goes only now that the new one is complete
+        os.replace(writing, out)
+        fsync_dir(out.parent)
     if not keep_cache:
         shutil.rmtree(cache, ignore_errors=True)
     return report
