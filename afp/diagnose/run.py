@@ -88,6 +88,29 @@ def _example(raw: dict[str, Any], j: int, cams: list[str], att: torch.Tensor, gr
     return {"episode": int(raw["episode_index"][j]), "frame": int(raw["frame_index"][j]), "panels": panels}
 
 
+def _check_policy_cameras(label: str, path: str, setting: str, dataset: str, meta: Any) -> None:
+    """Refuse a dataset that lacks a camera the saved policy was trained with (LeRobot-format policies).
+
+    LeRobot rebuilds a policy's inputs from the dataset it is given, so without this check a policy would be
+    scored on other cameras than its own, silently.
+    """
+    cfg_file = Path(path).expanduser() / "config.json"
+    try:
+        saved = json.loads(cfg_file.read_text())
+    except (OSError, ValueError):
+        return  # not a LeRobot-format save: the adapter checks its own inputs
+    feats = saved.get("input_features") if isinstance(saved, dict) else None
+    if not isinstance(feats, dict):
+        return
+    wanted = [k for k in feats if k.startswith("observation.images.")]
+    have = list(getattr(meta, "camera_keys", []))
+    absent = [k for k in wanted if k not in have]
+    if absent:
+        raise DiagnoseError(f"dataset {setting}={dataset} has no camera {', '.join(absent)} that policy {label} was "
+                            f"trained with (it has {have or 'no cameras'}); diagnose on data recorded with the "
+                            "policy's cameras")
+
+
 def diagnose(adapter_name: str, policies: dict[str, str], data: dict[str, str], out: Path, *, masks: str | None = "auto",
              frames: int = 64, seed: int = 0, batch_size: int = 8, n_examples: int = 3,
              log: Callable[[str], None] = print) -> dict[str, Any]:
@@ -96,6 +119,9 @@ def diagnose(adapter_name: str, policies: dict[str, str], data: dict[str, str], 
     if missing:
         raise DiagnoseError(f"no saved policy at {', '.join(missing)}: --policy takes LABEL=DIR of a saved policy")
     metas = {setting: load_metadata(dataset) for setting, dataset in data.items()}  # every dataset readable first
+    for label, path in policies.items():
+        for setting, dataset in data.items():
+            _check_policy_cameras(label, path, setting, dataset, metas[setting])
     adapter = get_adapter(adapter_name)
     results: dict[str, dict[str, SettingResult]] = {}
     for label, path in policies.items():

@@ -11,7 +11,7 @@ or power loss leaves whole files or none; temporaries of a killed run are remove
 and a cached episode that cannot be read back is simulated again. Re-running the same command reuses the
 cache and only simulates the seeds still missing; the LeRobot dataset and its mask store
 (``<out>/afp_masks``) are then written into ``.<out>.writing/``, fsynced and renamed onto ``<out>`` in one
-step (an ``--overwrite``\ d old dataset stays until then), and the cache is removed.
+step (an old dataset replaced with ``--overwrite`` stays until then), and the cache is removed.
 
 Image storage: dtype ``"image"`` (lossless PNG inside the parquet files), not ``"video"``. At 128 px a
 frame is ~20 kB, demonstrations stay small, no video encoder is needed, and masks line up with frames

@@ -71,9 +71,14 @@ def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu") -> LoadedP
     path = Path(policy_dir)
     if not (path / "config.json").exists():
         raise EvalError(f"{path} is not a saved LeRobot policy (no config.json); pass the folder save_pretrained wrote")
-    cfg = PreTrainedConfig.from_pretrained(str(path))
-    cfg.device = device
-    policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
+    try:
+        cfg = PreTrainedConfig.from_pretrained(str(path))
+        cfg.device = device
+        policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
+    except Exception as e:  # noqa: BLE001 - LeRobot/draccus/safetensors raise many types for a damaged save
+        brief = " ".join(str(e).split())[:300]
+        raise EvalError(f"could not load the policy in {path} ({type(e).__name__}: {brief}); its config.json or "
+                        "weights are damaged or from another LeRobot version: save the policy again") from e
     policy.to(device).eval()
     try:
         pre, post = make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}})

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from bad_input_helpers import TINY_ACT, copy_dataset, one_error, one_error_unchanged, runner, sets, tree, truncate
+from bad_input_helpers import copy_dataset, one_error, one_error_unchanged, runner, tree, truncate
 from safetensors.torch import load_file, save_file
 
 from afp.cli.main import app
