@@ -61,10 +61,18 @@ def storage_errors(path: Path | str, what: str = "write") -> Iterator[None]:
         if code in _UNWRITABLE:
             raise UnwritableError(f"cannot {what} {path}: the folder is not writable ({os.strerror(code)}); "
                                   "fix its permissions or choose another output folder") from e
-        if code == errno.ENOTDIR:
+        if code == errno.ENOTDIR or (code == errno.EEXIST and _file_in_path(path) is not None):
             raise UnwritableError(f"cannot {what} {path}: part of the path is a file, not a folder; "
                                   "choose another output folder") from e
         raise
+
+
+def _file_in_path(path: Path | str) -> Path | None:
+    """The first existing ancestor of ``path`` that is not a folder (``mkdir(parents=True)`` then fails with EEXIST)."""
+    for parent in Path(path).parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
 
 
 def fsync_file(path: Path | str) -> None:

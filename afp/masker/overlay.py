@@ -12,9 +12,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from afp.atomic import atomic_write_with
 from afp.constants import camera_short_name
 from afp.mask_store import MaskStore
-from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot
+from afp.masker.sources import DataSourceError, episode_bounds, open_lerobot, read_frame
 
 TINT = np.array([0, 230, 255], np.float32)
 
@@ -56,7 +57,7 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
         raise DataSourceError(f"store {store_path} has no masks for the cameras of {dataset_root}")
     length = stop - start
     pick = sorted({round(i * (length - 1) / max(n - 1, 1)) for i in range(min(n, length))})
-    items = {i: ds[start + i] for i in range(length)} if gif else {i: ds[start + i] for i in pick}
+    items = {i: read_frame(ds, start + i) for i in (range(length) if gif else pick)}
     frame_h = min(int(items[pick[0]][k].shape[-2]) for k in cams)
     factor = max(1, -(-min_height // frame_h))
     rows = []
@@ -66,8 +67,8 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
     width = max(r.shape[1] for r in rows)
     rows = [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0))) for r in rows]
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(_upscale(np.concatenate(rows, axis=0), factor)).save(out)
+    strip = Image.fromarray(_upscale(np.concatenate(rows, axis=0), factor))
+    atomic_write_with(out, lambda tmp: strip.save(tmp, format="PNG"))
     written = [out]
     if gif:
         frames = []
@@ -77,6 +78,7 @@ def show_episode(store_path: str | Path, dataset_root: str | Path, episode: int,
             tiles = [np.pad(t, ((0, h - t.shape[0]), (0, 0), (0, 0))) for t in tiles]
             frames.append(Image.fromarray(_upscale(np.concatenate(tiles, axis=1), factor)))
         g = out.with_suffix(".gif")
-        frames[0].save(g, save_all=True, append_images=frames[1:], duration=max(20, int(1000 / ds.fps)), loop=0)
+        atomic_write_with(g, lambda tmp: frames[0].save(tmp, format="GIF", save_all=True, append_images=frames[1:],
+                                                         duration=max(20, int(1000 / ds.fps)), loop=0))
         written.append(g)
     return written

@@ -202,3 +202,44 @@ def test_masker_disk_full_during_a_checkpoint_keeps_the_previous_one_then_resume
     want = load_file(str(_ckpt(ref, 2) / "model.safetensors"))
     got = load_file(str(_ckpt(run, 2) / "model.safetensors"))
     assert all(torch.equal(got[k], want[k]) for k in want)
+
+
+def test_masks_predict_stops_at_a_truncated_video_and_the_rerun_matches(tmp_path, masker_run):
+    """A video file cut short: exit 2 naming the frame and the fix; once the file is restored, the rerun resumes and
+    the store equals an uninterrupted run's, mask for mask."""
+    from afp.mask_store import MaskStore
+
+    ds = write_lerobot(tmp_path / "video", episodes=2, n_frames=5, size=(32, 48), cameras=("top",), masks="none",
+                       seed=6, video=True)
+    base = ["masks", "predict", "--model", str(masker_run), "--dataset", str(ds), "--no-progress", "--batch-size", "2"]
+    r = runner.invoke(app, [*base, "--out", str(tmp_path / "ref")])
+    assert r.exit_code == 0, r.output
+    videos = sorted((ds / "videos").rglob("*.mp4"))
+    assert videos
+    saved = {v: v.read_bytes() for v in videos}
+    for v in videos:
+        truncate(v, 0.3)
+    out = tmp_path / "store"
+    one_error([*base, "--out", out], "could not read frame", "truncated or corrupt", "re-create it")
+    assert not list(out.glob(".episode_*"))  # no half-written episode file
+    for v, data in saved.items():
+        v.write_bytes(data)
+    r = runner.invoke(app, [*base, "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    a, b = MaskStore(out), MaskStore(tmp_path / "ref")
+    assert a.episodes() == b.episodes() == [0, 1]
+    for ep in (0, 1):
+        assert torch.equal(a.read_episode(ep)["top"], b.read_episode(ep)["top"])
+
+
+def test_masks_verify_and_show_refuse_incomplete_stores_and_bad_paths(tmp_path, toy_dataset):
+    store = tmp_path / "store"
+    shutil.copytree(toy_dataset / "afp_masks", store)
+    (store / "episode_000002.safetensors").unlink()
+    one_error_unchanged(["masks", "verify", "--store", store, "--dataset", toy_dataset], [store],
+                        "is incomplete", "episodes missing [2]", "rerun afp masks predict")
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    base = ["masks", "show", "--store", toy_dataset / "afp_masks", "--dataset", toy_dataset, "--no-gif"]
+    one_error_unchanged([*base, "-o", blocker / "strip.png"], [blocker], "part of the path is a file")
+    one_error_unchanged([*base, "--episode", "99", "-o", tmp_path / "s.png"], [tmp_path / "s.png"], "episode 99 is not in")

@@ -193,3 +193,18 @@ def test_demo_refuses_another_configs_folder_a_corrupt_record_and_bad_paths(tmp_
     one_error_unchanged(["demo", "--quick", "-o", blocker / "demo"], [blocker], "part of the path is a file")
     one_error_unchanged(["demo", "--quick", "-o", tmp_path / "new", "--set", "policy.lam=many"], [tmp_path / "new"],
                         "policy.lam")
+
+
+def test_diagnose_stops_at_nan_masks_without_writing_a_report(tmp_path, act_policy, toy_dataset):
+    from safetensors.torch import load_file, save_file
+
+    store = tmp_path / "store"
+    import shutil
+
+    shutil.copytree(toy_dataset / "afp_masks", store)
+    for f in store.glob("episode_*.safetensors"):
+        t = load_file(str(f))
+        save_file({k: torch.full_like(v, float("nan")) for k, v in t.items()}, str(f))  # another tool's store
+    out = tmp_path / "diag"
+    one_error_unchanged(["diagnose", "-a", "act", "-p", f"act={act_policy}", "-d", f"id={toy_dataset}", "-o", out,
+                         "--frames", "4", "--masks", store], [out, store], "NaN or inf")
