@@ -23,6 +23,11 @@ class DatasetError(UserError, RuntimeError):
     """The dataset (or its masks) cannot be used as asked; the message says why."""
 
 
+def _brief(e: BaseException) -> str:
+    """A library's exception as one short line for a message."""
+    return f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"
+
+
 def _repo_and_root(dataset: str) -> tuple[str, Path | None]:
     path = Path(dataset).expanduser()
     if path.exists():
@@ -43,7 +48,8 @@ def load_metadata(dataset: str) -> Any:
     try:
         return LeRobotDatasetMetadata(repo_id, root=root)
     except Exception as e:  # noqa: BLE001 - surface a user-level message
-        raise DatasetError(f"could not read dataset metadata of {dataset!r}: {e}") from e
+        raise DatasetError(f"could not read dataset metadata of {dataset!r} ({_brief(e)}); a file under meta/ may be "
+                           "truncated or corrupt: re-download or re-create the dataset") from e
 
 
 def resolve_mask_source(dataset: str, masks: str | None, cameras: Sequence[str], features: dict) -> MaskStore | str | None:
@@ -101,7 +107,8 @@ class MaskedLeRobotDataset(Dataset):
             self.base = LeRobotDataset(repo_id, root=root, delta_timestamps=delta_timestamps, episodes=episodes,
                                        video_backend=video_backend)
         except Exception as e:  # noqa: BLE001
-            raise DatasetError(f"could not open dataset {dataset!r}: {e}") from e
+            raise DatasetError(f"could not open dataset {dataset!r} ({_brief(e)}); a parquet or video file may be "
+                               "truncated or corrupt: re-download or re-create the dataset") from e
         self.cameras = [camera_short_name(c) for c in cameras]
         have = list(self.base.meta.camera_keys)
         absent = [c for c in cameras if c not in have]

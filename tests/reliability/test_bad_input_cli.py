@@ -113,6 +113,9 @@ def test_masker_train_refuses_bad_data_and_output_paths(tmp_path, toy_dataset):
     one_error_unchanged([*base, tmp_path / "nope"], [run], "does not exist", "--dataset")
     (tmp_path / "empty").mkdir()
     one_error_unchanged([*base, tmp_path / "empty"], [run], "holds no episodes")
+    for sub in ("image", "alpha"):  # one scenario with one episode that has no frames
+        (tmp_path / "hollow" / "scene" / "ep0" / sub).mkdir(parents=True)
+    one_error_unchanged([*base, tmp_path / "hollow"], [run], "holds no episodes")
     blocker = tmp_path / "a_file"
     blocker.write_text("x")
     one_error_unchanged(["masker", "train", "--out", blocker / "run", "--max-steps", "1", *MASKER, "--data", toy_dataset],

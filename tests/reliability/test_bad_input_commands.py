@@ -72,7 +72,7 @@ def test_finetune_refuses_a_store_for_another_dataset(tmp_path, toy_dataset, oth
 def test_finetune_refuses_a_truncated_parquet_file(tmp_path, damaged_parquet):
     out = tmp_path / "run"
     one_error(["finetune", "-a", "act", "-d", damaged_parquet, "-o", out, "--steps", "1", "--batch-size", "2",
-               "--no-progress", *sets(TINY_ACT)], str(damaged_parquet))
+               "--no-progress", *sets(TINY_ACT)], str(damaged_parquet), "truncated or corrupt", "re-create")
     assert _empty_or_absent(out)
 
 
@@ -102,7 +102,7 @@ def test_diagnose_refuses_missing_damaged_and_mismatched_data(tmp_path, act_poli
     base = ["diagnose", "-a", "act", "-p", f"act={act_policy}", "-o", out, "--frames", "4"]
     one_error_unchanged([*base, "-d", f"id={tmp_path / 'nope'}"], [out], "not found", "LeRobot v3 folder")
     one_error_unchanged([*base, "-d", f"id={toy_dataset}", "-d", f"ood={damaged_parquet}"], [out],
-                        str(damaged_parquet))
+                        str(damaged_parquet), "truncated or corrupt")
     one_error_unchanged([*base, "-d", f"id={toy_dataset}", "--masks", other_store], [out, other_store],
                         "does not match the dataset", "afp masks predict")
 
