@@ -81,9 +81,10 @@ def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:
         data={"root": str(paths.masker_set), "short_side": cfg.data.size, "crop": False, "val_fraction": 0.25,
               "clips_per_episode": 8, "speed_min": 1.0, "speed_max": 3.0},
     )  # fmt: skip
-    if paths.masker_run.exists() and not (paths.masker_run / "checkpoints").exists():
+    # Resume only from a finished checkpoint; a run killed before (or during) its first save starts over.
+    resume = any((paths.masker_run / "checkpoints").glob("step_*"))
+    if paths.masker_run.exists() and not resume:
         shutil.rmtree(paths.masker_run)
-    resume = (paths.masker_run / "checkpoints").exists()
     result = train(tc, resume=resume)
     val = result.val or {}
     return {"checkpoint": str(result.checkpoint), "steps": result.steps, "backbone": result.weights_source,
@@ -132,7 +133,9 @@ def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str) -
         steps=p.steps, batch_size=p.batch_size, seed=p.seed, log_every=p.log_every, save_every=max(p.log_every, p.steps // 4),
         keep_checkpoints=1, optim={"lr": p.lr}, afp=afp,
     )  # fmt: skip
-    resume = (out / "checkpoints").exists()
+    from afp.checkpoint import has_checkpoints
+
+    resume = has_checkpoints(out)  # not just the folder: a kill during the first save leaves only a temporary
     res = finetune(fc, resume=resume, log=lambda m: print(f"  {m}"))
     if res.interrupted or res.policy_dir is None:
         raise KeyboardInterrupt  # the trainer saved a checkpoint; rerunning the demo resumes from it

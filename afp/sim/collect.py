@@ -223,6 +223,8 @@ def collect(
         raise CollectError(f"unknown camera(s) {unknown} for task {task.name}; known: {list(_known_cameras(task))}")
     config = CollectConfig(task.name, config.episodes, setting, tuple(config.cameras), config.size, config.seed, config.max_attempts)
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise CollectError(f"--out {out} is a file, not a folder; choose another --out")
     if out.exists() and not overwrite:
         raise CollectError(f"{out} already exists; pass --overwrite to replace it (a cached partial run in {out.name}.partial is kept)")
     for parent in out.parents:
