@@ -119,7 +119,9 @@ class MaskedLeRobotDataset(Dataset):
         self.source = resolve_mask_source(dataset, masks, cameras, self.base.meta.features)
         if isinstance(self.source, MaskStore):
             try:
-                self.source.check_matches(self._episode_lengths(episodes), cameras)
+                lengths = self._episode_lengths(episodes)
+                self.source.check_matches(lengths, cameras)
+                self._check_mask_sizes(self.source, lengths)
             except MaskStoreError as e:
                 raise DatasetError(str(e)) from e
         if self.source is None and require_masks:
@@ -130,6 +132,22 @@ class MaskedLeRobotDataset(Dataset):
             )
         if len(self.base) == 0:
             raise DatasetError(f"dataset {dataset!r} has no frames")
+
+    def _check_mask_sizes(self, store: MaskStore, lengths: dict[int, int]) -> None:
+        """Every episode file's masks have the size the store's index gives their camera (headers only).
+
+        A file written by another tool at another size would otherwise be stretched onto the image silently.
+        """
+        for ep in lengths:
+            shapes = store.episode_shapes(ep)
+            for cam in self.cameras:
+                want = tuple(store.cameras[cam])
+                have = tuple(shapes[cam][1:])
+                if have != want:
+                    raise DatasetError(
+                        f"mask store {store.root}: episode {ep} camera {cam!r} holds {have[0]}x{have[1]} masks but "
+                        f"the store's index gives that camera size {want[0]}x{want[1]}; the file was written by "
+                        "another tool or for another dataset: rewrite it (afp masks predict --overwrite)")
 
     def _episode_lengths(self, episodes: list[int] | None) -> dict[int, int]:
         """``{episode_index: frames}`` of the episodes this dataset serves (all, or the ``episodes`` asked for)."""

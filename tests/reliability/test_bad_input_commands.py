@@ -208,3 +208,21 @@ def test_diagnose_stops_at_nan_masks_without_writing_a_report(tmp_path, act_poli
     out = tmp_path / "diag"
     one_error_unchanged(["diagnose", "-a", "act", "-p", f"act={act_policy}", "-d", f"id={toy_dataset}", "-o", out,
                          "--frames", "4", "--masks", store], [out, store], "NaN or inf")
+
+
+@pytest.mark.parametrize("damage, expect", [
+    (lambda t: t.to(torch.int8), "dtype"),           # integer masks written by another tool
+    (lambda t: t.float() * 3.0 + 0.5, "[0, 1]"),     # values outside [0, 1]
+    (lambda t: t[:, :, :5].contiguous(), "holds 64x5 masks"),  # another width than the index gives
+])
+def test_finetune_refuses_masks_of_the_wrong_dtype_range_or_shape(tmp_path, toy_dataset, damage, expect):
+    from safetensors.torch import load_file, save_file
+
+    ds = copy_dataset(toy_dataset, tmp_path / "ds")
+    for f in (ds / "afp_masks").glob("episode_*.safetensors"):
+        t = load_file(str(f))
+        save_file({k: damage(v.clone()) for k, v in t.items()}, str(f))
+    out = tmp_path / "run"
+    one_error(["finetune", "-a", "act", "-d", ds, "-o", out, "--steps", "1", "--batch-size", "2", "--no-progress",
+               *sets(TINY_ACT)], expect)
+    assert not list(out.glob("checkpoints/step_*"))
