@@ -46,6 +46,10 @@ def predict_cmd(
     parts = parse_shard(shard) if shard is not None else None  # a bad value fails before anything loads
     if parts is not None and write_dataset is not None:
         raise UserError("--write-dataset needs every episode: run it once all shards are done, without --shard")
+    if write_dataset is not None and write_dataset.exists():  # refuse now, not after hours of prediction
+        from afp.errors import OutputExistsError
+
+        raise OutputExistsError(f"{write_dataset} already exists; choose a new folder for --write-dataset")
     console = Console(stderr=True, soft_wrap=True)
     result = predict_dataset(model, dataset, out, cameras=camera, episodes=episode, batch_size=batch_size,
                              short_side=short_side, device=device, overwrite=overwrite,

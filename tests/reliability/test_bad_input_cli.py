@@ -246,3 +246,10 @@ def test_masks_verify_and_show_refuse_incomplete_stores_and_bad_paths(tmp_path, 
     base = ["masks", "show", "--store", toy_dataset / "afp_masks", "--dataset", toy_dataset, "--no-gif"]
     one_error_unchanged([*base, "-o", blocker / "strip.png"], [blocker], "part of the path is a file")
     one_error_unchanged([*base, "--episode", "99", "-o", tmp_path / "s.png"], [tmp_path / "s.png"], "episode 99 is not in")
+
+
+def test_masks_predict_refuses_an_existing_dataset_copy_before_predicting(tmp_path, masker_run, toy_dataset):
+    out, copy = tmp_path / "store", tmp_path / "copy"
+    copy.mkdir()
+    one_error_unchanged(["masks", "predict", "--model", masker_run, "--dataset", toy_dataset, "--out", out,
+                         "--no-progress", "--write-dataset", copy], [out, copy], "already exists", "--write-dataset")
