@@ -1,6 +1,6 @@
 """The ``lerobot_policy_afp`` plugin (integrations/lerobot-train, installed with ``pip install -e``): LeRobot
-discovers ``smolvla_afp`` by its own convention and the policy's training forward returns
-``L_act + afp_lam * L_AFP`` with the adapter's a-bar (weighted form; PCGrad needs afp)."""
+discovers ``smolvla_afp`` by its own convention and the policy's training forward returns a loss of value
+``L_act + afp_lam * L_AFP`` with the adapter's a-bar (its PCGrad gradient: test_lerobot_train_pcgrad.py)."""
 
 from __future__ import annotations
 
@@ -86,7 +86,8 @@ def _adapter_step(adapter, policy, batch):
 
 
 def test_lerobot_train_cli_trains_smolvla_afp_with_the_weighted_loss(tmp_path: Path) -> None:
-    """The real ``lerobot-train`` entry point, two steps, finding the installed plugin by itself."""
+    """The real ``lerobot-train`` entry point, two steps, finding the installed plugin by itself
+    (``afp_mode=weighted``; PCGrad through the CLI: test_lerobot_train_pcgrad.py)."""
     import os
     import re
     import subprocess
@@ -98,7 +99,7 @@ def test_lerobot_train_cli_trains_smolvla_afp_with_the_weighted_loss(tmp_path: P
         "type": "smolvla_afp", "vlm_model_name": o["vlm_model_name"], "load_vlm_weights": "false",
         "num_vlm_layers": o["num_vlm_layers"], "resize_imgs_with_padding": "[64,64]", "chunk_size": 4,
         "n_action_steps": 4, "max_state_dim": 8, "max_action_dim": 8, "tokenizer_max_length": 16,
-        "device": "cpu", "push_to_hub": "false", "afp_lam": 0.5,
+        "device": "cpu", "push_to_hub": "false", "afp_lam": 0.5, "afp_mode": "weighted",
     }
     args = [str(Path(sys.executable).parent / "lerobot-train"), "--dataset.repo_id=local/toy",
             f"--dataset.root={toy_dataset()}", *[f"--policy.{k}={v}" for k, v in policy.items()],

@@ -5,9 +5,10 @@ name starts with ``lerobot_policy_``); importing the configuration modules regis
 ``PreTrainedConfig.register_subclass``. LeRobot then finds the policy classes and processors by its naming
 convention (``configuration_X`` -> ``modeling_X.<Name>Policy`` and ``processor_X.make_X_pre_post_processors``).
 
-The policies are SmolVLA / pi0.5 whose training ``forward`` returns ``L_act + afp_lam * L_AFP`` (the
-weighted form). One-sided PCGrad needs two gradients per step, which ``lerobot-train``'s single
-``backward()`` cannot give: use ``afp finetune`` for PCGrad.
+The policies are SmolVLA / pi0.5 whose training ``forward`` adds ``afp_lam * L_AFP``: with
+``afp_mode="pcgrad"`` (the default) it takes the two gradients itself and returns a surrogate loss whose
+gradient is the one-sided PCGrad combination, so ``lerobot-train``'s single ``accelerator.backward(loss)``
+applies PCGrad (see :mod:`lerobot_policy_afp.afp_fields`); ``"weighted"`` returns the plain weighted sum.
 """
 
 from lerobot_policy_afp.configuration_pi05_afp import PI05AFPConfig

@@ -13,4 +13,5 @@ from lerobot_policy_afp.afp_fields import AFPOptions
 @PreTrainedConfig.register_subclass("pi05_afp")
 @dataclass
 class PI05AFPConfig(AFPOptions, PI05Config):
-    """PI05Config plus the AFP fields (``afp_lam``, ``afp_reduction``, ``afp_per_layer``, ``afp_eps``)."""
+    """PI05Config plus the AFP fields (``afp_mode``, ``afp_lam``, ``afp_reduction``, ``afp_per_layer``, ``afp_eps``,
+    ``afp_detach_normaliser``)."""

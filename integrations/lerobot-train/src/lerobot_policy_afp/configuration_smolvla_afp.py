@@ -13,4 +13,5 @@ from lerobot_policy_afp.afp_fields import AFPOptions
 @PreTrainedConfig.register_subclass("smolvla_afp")
 @dataclass
 class SmolVLAAFPConfig(AFPOptions, SmolVLAConfig):
-    """SmolVLAConfig plus the AFP fields (``afp_lam``, ``afp_reduction``, ``afp_per_layer``, ``afp_eps``)."""
+    """SmolVLAConfig plus the AFP fields (``afp_mode``, ``afp_lam``, ``afp_reduction``, ``afp_per_layer``, ``afp_eps``,
+    ``afp_detach_normaliser``)."""

@@ -1,4 +1,4 @@
-"""``PI05AFPPolicy``: pi0.5 whose training forward adds ``afp_lam * L_AFP`` (weighted, no PCGrad)."""
+"""``PI05AFPPolicy``: pi0.5 whose training forward adds ``afp_lam * L_AFP`` (one-sided PCGrad or weighted)."""
 
 from __future__ import annotations
 

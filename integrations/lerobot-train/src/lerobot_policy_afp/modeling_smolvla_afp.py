@@ -1,4 +1,4 @@
-"""``SmolVLAAFPPolicy``: SmolVLA whose training forward adds ``afp_lam * L_AFP`` (weighted, no PCGrad)."""
+"""``SmolVLAAFPPolicy``: SmolVLA whose training forward adds ``afp_lam * L_AFP`` (one-sided PCGrad or weighted)."""
 
 from __future__ import annotations
 
