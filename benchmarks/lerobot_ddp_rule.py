@@ -16,14 +16,26 @@ are not only the random init), per lambda: the relative difference ``|G_ddp - G_
 often the projection decisions differ (some rank's decision != the global one), with 95% Wilson intervals.
 With no projection anywhere and equal kept counts the two rules are the same linear combination.
 
+``--lerobot-train`` instead checks the real thing once: ``torchrun --nproc-per-node 2`` (gloo) runs one
+``lerobot-train`` step of a tiny ``smolvla_afp`` with ``afp_mode=pcgrad`` (SGD), each rank recording the frames
+it trained on; then, in this process, the plugin's own forward on each rank's frames gives the per-rank PCGrad
+gradients, and the run's weight change is compared with (a) their mean and (b) PCGrad on all the frames at once
+(the global-batch rule). SmolVLA's flow-matching noise and time are drawn per frame index in every process (its
+forward takes them as arguments), so the offline passes use the run's noise.
+
     python benchmarks/lerobot_ddp_rule.py                     # seed 0, 16 steps, batch 8 = 2 x 4
     python benchmarks/lerobot_ddp_rule.py --steps 32 --lams 0.1 300 3000 --json runs/ddp_rule.json
+    python benchmarks/lerobot_ddp_rule.py --lerobot-train     # the 2-process lerobot-train check
 """
 
 from __future__ import annotations
 
 import argparse
+import glob
 import json
+import os
+import shutil
+import subprocess
 import sys
 import tempfile
 import time
@@ -121,7 +133,121 @@ def run_lam(lam: float, args: argparse.Namespace, root: Path) -> dict[str, Any]:
     }
 
 
+def pin_noise_per_frame(record: Path | None = None) -> None:
+    """SmolVLA's noise and time from the frame index (not the global generator); optionally append each
+    forward's frame indices to ``record``."""
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    stock = SmolVLAPolicy.forward
+
+    def forward(self: Any, batch: dict[str, Any], noise: Any = None, time: Any = None, **kwargs: Any) -> Any:
+        idx = [int(i) for i in batch["index"]]
+        if record is not None:
+            with record.open("a") as f:
+                f.write(json.dumps(idx) + "\n")
+        gens = [torch.Generator().manual_seed(10_000 + i) for i in idx]
+        shape = (self.config.chunk_size, self.config.max_action_dim)
+        device = batch["action"].device
+        noise = torch.stack([torch.randn(shape, generator=g) for g in gens]).to(device)
+        time = torch.stack([torch.rand((), generator=g) * 0.999 + 0.001 for g in gens]).to(device)
+        return stock(self, batch, noise, time, **kwargs)
+
+    SmolVLAPolicy.forward = forward  # this process only (a benchmark run, or one torchrun rank)
+
+
+def launch_rank(seen_dir: str, lerobot_args: list[str]) -> int:
+    """One torchrun rank: lerobot-train's own main() with the noise pinned and the frames recorded."""
+    torch.set_num_threads(1)
+    pin_noise_per_frame(Path(seen_dir) / f"rank{os.environ.get('RANK', '0')}.jsonl")
+    from lerobot.scripts.lerobot_train import main as lerobot_train_main
+
+    sys.argv = ["lerobot-train", *lerobot_args]
+    lerobot_train_main()
+    return 0
+
+
+def check_lerobot_train(args: argparse.Namespace) -> int:
+    """The 2-process ``lerobot-train`` run vs the mean of per-rank PCGrad and vs the global-batch rule."""
+    import lerobot_policy_afp  # noqa: F401 - registers smolvla_afp
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from safetensors.torch import load_file
+
+    lam, lr, clip, per_rank = args.lams[-1], 0.05, 10.0, args.batch_size // args.ranks
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory(prefix="afp-ddp-lerobot-") as tmp_s:
+        tmp = Path(tmp_s)
+        root = build_toy_dataset(tmp / "toy", ToySpec(episodes=4, frames=16, size=48, seed=args.seed))
+        meta = load_metadata(str(root))
+        adapter = get_adapter("smolvla")
+        torch.manual_seed(args.seed)
+        init, init_afp, seen = tmp / "init", tmp / "init_afp", tmp / "seen"
+        adapter.save_policy(adapter.build_policy(meta, {"tiny": True}), str(init))
+        shutil.copytree(init, init_afp)
+        seen.mkdir()
+        cfg_json = json.loads((init_afp / "config.json").read_text())
+        (init_afp / "config.json").write_text(json.dumps({**cfg_json, "type": "smolvla_afp"}))
+        lerobot_args = [
+            f"--policy.path={init_afp}", f"--policy.afp_lam={lam}", "--policy.afp_mode=pcgrad", "--policy.device=cpu",
+            "--policy.push_to_hub=false", "--dataset.repo_id=local/toy", f"--dataset.root={root}",
+            "--dataset.episodes=[0]", f"--batch_size={per_rank}", "--steps=1", "--num_workers=0", "--log_freq=1",
+            "--save_checkpoint=true", "--save_freq=1", "--use_policy_training_preset=false", "--optimizer.type=sgd",
+            f"--optimizer.lr={lr}", f"--optimizer.grad_clip_norm={clip}", "--scheduler.type=cosine_decay_with_warmup",
+            "--scheduler.num_warmup_steps=0", "--scheduler.num_decay_steps=10", f"--scheduler.peak_lr={lr}",
+            f"--scheduler.decay_lr={lr}", "--wandb.enable=false", f"--output_dir={tmp / 'lerobot'}"]
+        t0 = time.perf_counter()
+        proc = subprocess.run(
+            [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(args.ranks), "--master-port",
+             str(29500 + os.getpid() % 1000), __file__, "--launch-rank", str(seen), "--", *lerobot_args],
+            env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=1200)
+        if proc.returncode != 0:
+            print((proc.stdout + proc.stderr)[-4000:])
+            return 1
+        print(f"torchrun, {args.ranks} ranks (gloo), one lerobot-train step: {time.perf_counter() - t0:.0f} s")
+        frames = [json.loads((seen / f"rank{r}.jsonl").read_text().splitlines()[0]) for r in range(args.ranks)]
+        pin_noise_per_frame()
+        cfg = PreTrainedConfig.from_pretrained(str(init_afp))
+        cfg.afp_lam, cfg.device = lam, "cpu"
+        policy = get_policy_class(cfg.type).from_pretrained(str(init_afp), config=cfg)
+        pre, _ = make_pre_post_processors(cfg, pretrained_path=str(init_afp))
+        ds = LeRobotDataset("local/toy", root=root, delta_timestamps=resolve_delta_timestamps(cfg, meta),
+                            video_backend="pyav")
+        named = [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+
+        def plugin_gradient(idx: list[int]) -> tuple[torch.Tensor, dict[str, float]]:
+            policy.train()
+            policy.zero_grad(set_to_none=True)
+            loss, info = policy.forward(pre(default_collate([ds[i] for i in idx])))
+            loss.backward()
+            return flat([p.grad for _, p in named], [p for _, p in named]), info
+
+        def update(g: torch.Tensor) -> torch.Tensor:  # lerobot-train's clip_grad_norm_ then SGD
+            return -lr * min(1.0, clip / (float(g.norm()) + 1e-6)) * g
+
+        ranks = [plugin_gradient(idx) for idx in frames]
+        g_glob, info_glob = plugin_gradient([i for idx in frames for i in idx])
+        w0 = load_file(init / "model.safetensors")
+        (ckpt,) = glob.glob(str(tmp / "lerobot" / "checkpoints" / "[0-9]*" / "pretrained_model" / "model.safetensors"))
+        w1 = load_file(ckpt)
+        moved = torch.cat([(w1[n] - w0[n]).reshape(-1).double() for n, _ in named])
+        want_ddp = update(sum(g for g, _ in ranks) / len(ranks))
+        want_glob = update(g_glob)
+    for r, (idx, (_, info)) in enumerate(zip(frames, ranks)):
+        print(f"rank {r}: frames {idx}, projected {info['afp_projected']:.0f}, c_act {info['afp_c_act']:.4f}")
+    print(f"global batch: projected {info_glob['afp_projected']:.0f}, c_act {info_glob['afp_c_act']:.4f}")
+    print(f"run's update vs mean of per-rank PCGrad: relative difference "
+          f"{float((moved - want_ddp).norm() / want_ddp.norm()):.2e}")
+    print(f"run's update vs global-batch PCGrad (afp finetune's rule): relative difference "
+          f"{float((moved - want_glob).norm() / want_glob.norm()):.2e}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["--launch-rank"]:  # internal: one rank of the --lerobot-train check
+        return launch_rank(argv[1], argv[3:])
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--steps", type=int, default=16)
     ap.add_argument("--batch-size", type=int, default=8, help="global batch (split into --ranks equal parts)")
@@ -131,9 +257,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--lerobot-train", action="store_true",
+                    help="run the 2-process lerobot-train check (lam: the last of --lams) instead of the sweep")
     args = ap.parse_args(argv)
     if args.batch_size % args.ranks:
         ap.error(f"--batch-size {args.batch_size} must be a multiple of --ranks {args.ranks}")
+    if args.lerobot_train:
+        return check_lerobot_train(args)
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="afp-ddp-rule-") as tmp:

@@ -138,6 +138,11 @@ def pcgrad_surrogate(action_loss: torch.Tensor, afp_loss: torch.Tensor, params: 
     return _StoredGradient.apply(value, grads, *used), stats
 
 
+def _is_sharded(p: torch.Tensor) -> bool:
+    """An FSDP2 (DTensor) or FSDP1 (flat) parameter: autograd reaches the unsharded copies, not these."""
+    return type(p).__name__ in ("DTensor", "FlatParameter") or bool(getattr(p, "_is_flat_param", False))
+
+
 def afp_forward(policy: Any, adapter_name: str, parent_forward: Any, batch: dict[str, Any], *args: Any,
                 **kwargs: Any) -> Any:
     """``parent_forward`` under the adapter's attention capture, plus the AFP term when training with masks:
@@ -175,7 +180,12 @@ def afp_forward(policy: Any, adapter_name: str, parent_forward: Any, batch: dict
     info.update(gl.info())
     if not pcgrad:
         return loss + cfg.afp_lam * gl.loss, info
-    surrogate, stats = pcgrad_surrogate(loss, gl.loss, list(policy.parameters()), cfg.afp_lam)
+    params = list(policy.parameters())
+    if any(_is_sharded(p) for p in params):
+        raise AFPPluginError("afp_mode=pcgrad takes the two gradients with torch.autograd.grad, which does not reach "
+                             "FSDP-sharded parameters; under FSDP use --policy.afp_mode=weighted (or afp finetune's "
+                             "FSDP2 option for PCGrad)")
+    surrogate, stats = pcgrad_surrogate(loss, gl.loss, params, cfg.afp_lam)
     info.update(stats)
     return surrogate, info
 
