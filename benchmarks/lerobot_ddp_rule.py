@@ -60,14 +60,19 @@ def flat(grads: list[torch.Tensor | None], params: list[torch.Tensor]) -> torch.
 
 
 def part_gradients(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], cameras: list[str],
-                   params: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """One rank's local (g_act, g_afp, kept samples): the two gradients the plugin's forward takes."""
+                   params: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, int, float]:
+    """One rank's local (g_act, g_afp, kept samples, action-loss weight): the two gradients the plugin's forward
+    takes, and what SmolVLA's loss divides by (its valid, non-padded action entries: lerobot 0.6.1's
+    ``losses.sum() / num_valid``), which is how the global batch's loss weights this part."""
     masks = {c: raw[mask_feature_key(c)] for c in cameras}
-    out = adapter.forward(policy, adapter.preprocess(policy, raw), capture=True)
+    batch = adapter.preprocess(policy, raw)
+    out = adapter.forward(policy, batch, capture=True)
     gl = afp_loss(out.attention, pool_mask_to_grid(masks, out.grid))
     g_act = take_grads(out.action_loss, params, retain_graph=True)
     g_afp = take_grads(gl.loss, params, retain_graph=False)
-    return flat(g_act, params), flat(g_afp, params), gl.n_used
+    pad = batch.get("action_is_pad")
+    weight = float((~pad).sum()) if pad is not None else float(batch["action"].shape[0] * batch["action"].shape[1])
+    return flat(g_act, params), flat(g_afp, params), gl.n_used, weight
 
 
 def gram_of(a: torch.Tensor, f: torch.Tensor) -> Gram:
@@ -91,18 +96,22 @@ def run_lam(lam: float, args: argparse.Namespace, root: Path) -> dict[str, Any]:
     ds = MaskedLeRobotDataset(str(root), cameras=cameras, delta_timestamps=adapter.delta_timestamps(policy, meta),
                               masks="feature")
     opt = torch.optim.SGD(params, lr=args.lr)
-    rels, differ, ranks_differ, proj_glob, proj_rank, cosines = [], 0, 0, 0, 0, []
+    rels, differ, ranks_differ, proj_glob, proj_rank, cosines, weighting = [], 0, 0, 0, 0, [], []
     for step in range(args.steps):
         idx = batch_indices(step, args.batch_size, len(ds), args.seed)
         part = args.batch_size // args.ranks
         parts = [part_gradients(adapter, policy, default_collate([ds[i] for i in idx[r * part:(r + 1) * part]]),
                                 cameras, params) for r in range(args.ranks)]
-        per_rank = [combined(a, f, lam) for a, f, _ in parts]
+        per_rank = [combined(a, f, lam) for a, f, _, _ in parts]
         g_ddp = sum(g for g, _ in per_rank) / args.ranks
-        kept = sum(n for _, _, n in parts)
-        g_act = sum(a for a, _, _ in parts) / args.ranks  # equal parts: the action loss is their plain mean
-        g_afp = sum(f * n for _, f, n in parts) / kept if kept else torch.zeros_like(g_act)
+        # the global batch's gradients: the action loss weights each part by its valid entries, L_AFP by its
+        # kept samples (afp finetune's rule when the adapter reports the loss weight)
+        kept, weight = sum(p[2] for p in parts), sum(p[3] for p in parts)
+        g_act = sum(a * w for a, _, _, w in parts) / weight
+        g_afp = sum(f * n for _, f, n, _ in parts) / kept if kept else torch.zeros_like(g_act)
         g_glob, proj = combined(g_act, g_afp, lam)
+        g_act_ddp = sum(a for a, _, _, _ in parts) / args.ranks  # lam = 0 under DDP: the plain mean over ranks
+        weighting.append(float((g_act_ddp - g_act).norm() / g_act.norm()))
         rels.append(float((g_ddp - g_glob).norm() / g_glob.norm()))
         cosines.append(float(torch.dot(g_ddp, g_glob) / (g_ddp.norm() * g_glob.norm())))
         decisions = [p for _, p in per_rank]
@@ -128,6 +137,7 @@ def run_lam(lam: float, args: argparse.Namespace, root: Path) -> dict[str, Any]:
         "lam": lam, "steps": n,
         "rel_diff_mean": sum(rels) / n, "rel_diff_median": rels_sorted[n // 2], "rel_diff_max": max(rels),
         "cosine_ddp_vs_global_min": min(cosines),
+        "action_weighting_rel_diff_mean": sum(weighting) / n,
         "decision_differs": rate(differ, n), "ranks_disagree": rate(ranks_differ, n),
         "projection_rate_global": rate(proj_glob, n), "projection_rate_per_rank": rate(proj_rank, n * args.ranks),
     }
@@ -252,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=16)
     ap.add_argument("--batch-size", type=int, default=8, help="global batch (split into --ranks equal parts)")
     ap.add_argument("--ranks", type=int, default=2)
-    ap.add_argument("--lams", type=float, nargs="+", default=[0.1, 300.0, 3000.0])
+    ap.add_argument("--lams", type=float, nargs="+", default=[0.0, 0.1, 300.0, 3000.0])
     ap.add_argument("--lr", type=float, default=0.003)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
@@ -272,12 +282,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tiny SmolVLA, toy dataset (4 x 16 frames, seed {args.seed}), batch {args.batch_size} = "
           f"{args.ranks} x {args.batch_size // args.ranks}, {args.steps} SGD steps (lr {args.lr}) on the global rule")
     print(f"{'lam':>8} {'rel diff mean':>14} {'median':>9} {'max':>9} {'min cos':>8}  {'decision differs':>24}  "
-          f"{'proj global':>12} {'proj per rank':>14}")
+          f"{'proj global':>12} {'proj per rank':>14} {'lam=0 part':>11}")
     for r in rows:
         d = r["decision_differs"]
         print(f"{r['lam']:>8g} {r['rel_diff_mean']:>14.2e} {r['rel_diff_median']:>9.2e} {r['rel_diff_max']:>9.2e} "
               f"{r['cosine_ddp_vs_global_min']:>8.4f}  {d['k']:>3}/{d['n']:<3} [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}]"
-              f"{'':>6}  {r['projection_rate_global']['rate']:>12.2f} {r['projection_rate_per_rank']['rate']:>14.2f}")
+              f"{'':>6}  {r['projection_rate_global']['rate']:>12.2f} {r['projection_rate_per_rank']['rate']:>14.2f}"
+              f" {r['action_weighting_rel_diff_mean']:>11.2e}")
+    print("lam=0 part: |mean_r g_act(r) - g_act| / |g_act|, the difference stock DDP already has (ranks averaged "
+          "with equal weights, the global loss weights them by valid action entries)")
     print(f"wall {time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
