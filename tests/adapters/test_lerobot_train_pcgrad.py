@@ -89,6 +89,10 @@ def test_smolvla_afp_surrogate_gradient_is_afp_backwards_pcgrad() -> None:
     batch = _toy_batch(cfg, tuple(range(8)))
     info = _surrogate_vs_afp_backward(policy, SmolVLAPolicy, SmolVLAAdapter(), batch)
     assert info["afp_projected"] == 1.0 and info["afp_c_act"] > 1.0  # the projection is exercised
+    from afp.errors import UserError
+
+    with pytest.raises(UserError, match="per-sample losses"):  # lerobot-train's sample weighting
+        policy.forward(dict(batch), reduction="none")
     # weighted mode is the plain sum: its gradient differs from PCGrad's here.
     policy.config.afp_mode = "weighted"
     torch.manual_seed(4)
