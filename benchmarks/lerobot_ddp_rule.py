@@ -96,7 +96,7 @@ def run_lam(lam: float, args: argparse.Namespace, root: Path) -> dict[str, Any]:
     ds = MaskedLeRobotDataset(str(root), cameras=cameras, delta_timestamps=adapter.delta_timestamps(policy, meta),
                               masks="feature")
     opt = torch.optim.SGD(params, lr=args.lr)
-    rels, differ, ranks_differ, proj_glob, proj_rank, cosines, weighting = [], 0, 0, 0, 0, [], []
+    rels, differ, ranks_differ, proj_glob, proj_rank, cosines, weighting, own = [], 0, 0, 0, 0, [], [], []
     for step in range(args.steps):
         idx = batch_indices(step, args.batch_size, len(ds), args.seed)
         part = args.batch_size // args.ranks
@@ -112,6 +112,9 @@ def run_lam(lam: float, args: argparse.Namespace, root: Path) -> dict[str, Any]:
         g_glob, proj = combined(g_act, g_afp, lam)
         g_act_ddp = sum(a for a, _, _, _ in parts) / args.ranks  # lam = 0 under DDP: the plain mean over ranks
         weighting.append(float((g_act_ddp - g_act).norm() / g_act.norm()))
+        # PCGrad's own share: one decision on DDP's (equally weighted) averages vs a decision per rank
+        g_eq, _ = combined(g_act_ddp, sum(f for _, f, _, _ in parts) / args.ranks, lam)
+        own.append(float((g_ddp - g_eq).norm() / g_eq.norm()))
         rels.append(float((g_ddp - g_glob).norm() / g_glob.norm()))
         cosines.append(float(torch.dot(g_ddp, g_glob) / (g_ddp.norm() * g_glob.norm())))
         decisions = [p for _, p in per_rank]
@@ -138,6 +141,7 @@ def run_lam(lam: float, args: argparse.Namespace, root: Path) -> dict[str, Any]:
         "rel_diff_mean": sum(rels) / n, "rel_diff_median": rels_sorted[n // 2], "rel_diff_max": max(rels),
         "cosine_ddp_vs_global_min": min(cosines),
         "action_weighting_rel_diff_mean": sum(weighting) / n,
+        "per_rank_decision_rel_diff_mean": sum(own) / n, "per_rank_decision_rel_diff_max": max(own),
         "decision_differs": rate(differ, n), "ranks_disagree": rate(ranks_differ, n),
         "projection_rate_global": rate(proj_glob, n), "projection_rate_per_rank": rate(proj_rank, n * args.ranks),
     }
@@ -262,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=16)
     ap.add_argument("--batch-size", type=int, default=8, help="global batch (split into --ranks equal parts)")
     ap.add_argument("--ranks", type=int, default=2)
-    ap.add_argument("--lams", type=float, nargs="+", default=[0.0, 0.1, 300.0, 3000.0])
+    ap.add_argument("--lams", type=float, nargs="+", default=[0.1, 300.0, 3000.0])
     ap.add_argument("--lr", type=float, default=0.003)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
@@ -282,15 +286,17 @@ def main(argv: list[str] | None = None) -> int:
     print(f"tiny SmolVLA, toy dataset (4 x 16 frames, seed {args.seed}), batch {args.batch_size} = "
           f"{args.ranks} x {args.batch_size // args.ranks}, {args.steps} SGD steps (lr {args.lr}) on the global rule")
     print(f"{'lam':>8} {'rel diff mean':>14} {'median':>9} {'max':>9} {'min cos':>8}  {'decision differs':>24}  "
-          f"{'proj global':>12} {'proj per rank':>14} {'lam=0 part':>11}")
+          f"{'proj global':>12} {'proj per rank':>14} {'lam=0 part':>11} {'PCGrad part mean, max':>22}")
     for r in rows:
         d = r["decision_differs"]
         print(f"{r['lam']:>8g} {r['rel_diff_mean']:>14.2e} {r['rel_diff_median']:>9.2e} {r['rel_diff_max']:>9.2e} "
               f"{r['cosine_ddp_vs_global_min']:>8.4f}  {d['k']:>3}/{d['n']:<3} [{d['ci95'][0]:.2f}, {d['ci95'][1]:.2f}]"
               f"{'':>6}  {r['projection_rate_global']['rate']:>12.2f} {r['projection_rate_per_rank']['rate']:>14.2f}"
-              f" {r['action_weighting_rel_diff_mean']:>11.2e}")
+              f" {r['action_weighting_rel_diff_mean']:>11.2e} {r['per_rank_decision_rel_diff_mean']:>12.2e}, "
+              f"{r['per_rank_decision_rel_diff_max']:.2e}")
     print("lam=0 part: |mean_r g_act(r) - g_act| / |g_act|, the difference stock DDP already has (ranks averaged "
-          "with equal weights, the global loss weights them by valid action entries)")
+          "with equal weights, the global loss weights them by valid action entries); PCGrad part: |G_ddp - G_eq| / "
+          "|G_eq|, G_eq = one PCGrad decision on DDP's equally weighted mean gradients")
     print(f"wall {time.perf_counter() - t0:.0f} s")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
