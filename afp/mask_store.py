@@ -51,7 +51,8 @@ VERSION = 1
 _EPISODE_RE = re.compile(r"^episode_(\d{6})\.safetensors$")
 _DTYPES = {"F16": torch.float16, "BF16": torch.bfloat16, "F32": torch.float32}
 #: What a killed writer leaves in the store folder (see :func:`afp.atomic.atomic_write_with`).
-STALE_PREFIXES = (".episode_", ".index.json.")
+# ".tmp": safetensors' save_file (Rust) writes a ".tmpXXXXXX" beside its target first; a kill can leave it.
+STALE_PREFIXES = (".episode_", ".index.json.", ".tmp")
 
 
 class MaskStoreError(UserError, RuntimeError):

@@ -12,6 +12,16 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
 
+try:  # hypothesis profiles: "ci" (default, fast), "long" (10,000 cases per property; see docs/reliability.md)
+    from hypothesis import HealthCheck, settings
+
+    settings.register_profile("ci", max_examples=25, deadline=None)
+    settings.register_profile("long", max_examples=10_000, deadline=None,
+                              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    settings.load_profile(os.environ.get("AFP_HYPOTHESIS_PROFILE", "ci"))  # or: pytest --hypothesis-profile=long
+except ImportError:  # hypothesis is a dev extra
+    pass
+
 
 @pytest.fixture(scope="session")
 def toy_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:

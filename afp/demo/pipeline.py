@@ -81,9 +81,12 @@ def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:
         data={"root": str(paths.masker_set), "short_side": cfg.data.size, "crop": False, "val_fraction": 0.25,
               "clips_per_episode": 8, "speed_min": 1.0, "speed_max": 3.0},
     )  # fmt: skip
-    if paths.masker_run.exists() and not (paths.masker_run / "checkpoints").exists():
+    from afp.masker.checkpoint import latest_checkpoint
+
+    # Not `checkpoints/` existing: a kill inside the first save leaves only a temporary there.
+    if paths.masker_run.exists() and latest_checkpoint(paths.masker_run) is None:
         shutil.rmtree(paths.masker_run)
-    resume = (paths.masker_run / "checkpoints").exists()
+    resume = latest_checkpoint(paths.masker_run) is not None
     result = train(tc, resume=resume)
     val = result.val or {}
     return {"checkpoint": str(result.checkpoint), "steps": result.steps, "backbone": result.weights_source,
@@ -132,7 +135,10 @@ def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str) -
         steps=p.steps, batch_size=p.batch_size, seed=p.seed, log_every=p.log_every, save_every=max(p.log_every, p.steps // 4),
         keep_checkpoints=1, optim={"lr": p.lr}, afp=afp,
     )  # fmt: skip
-    resume = (out / "checkpoints").exists()
+    from afp.checkpoint import has_checkpoints
+
+    # Not `checkpoints/` existing: a kill inside the first save leaves only a temporary there.
+    resume = has_checkpoints(out)
     res = finetune(fc, resume=resume, log=lambda m: print(f"  {m}"))
     if res.interrupted or res.policy_dir is None:
         raise KeyboardInterrupt  # the trainer saved a checkpoint; rerunning the demo resumes from it

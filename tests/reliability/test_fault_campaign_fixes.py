@@ -1,0 +1,62 @@
+"""Bugs found by benchmarks/fault_campaign.py (SIGKILL, then resume), each pinned by a test.
+
+- The demo's fine-tune and masker stages decided "resume" from the mere existence of ``checkpoints/``,
+  which a save creates before its temporary; a SIGKILL inside the first save left only that temporary,
+  and every rerun of the demo then stopped with "--resume: no checkpoint" until ``--fresh``.
+- safetensors' ``save_file`` writes a ``.tmpXXXXXX`` file beside its target first; a kill inside a mask
+  store write left it in the store for good (the store removed only its own temporaries' names).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from afp.demo.config import demo_config
+from afp.demo.pipeline import DemoPaths, _finetune_stage
+from afp.mask_store import MaskStore
+
+TINY = {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "chunk_size": 4, "n_action_steps": 4}
+
+
+def test_a_kill_inside_the_first_checkpoint_save_does_not_block_the_rerun(tmp_path: Path, toy_dataset: Path) -> None:
+    cfg = demo_config(True, {"policy": {"steps": 2, "batch_size": 2, "log_every": 1, "overrides": TINY}})
+    paths = DemoPaths(tmp_path / "demo")
+    paths.train_set.parent.mkdir(parents=True)
+    os.symlink(toy_dataset, paths.train_set)
+    # What the SIGKILL left: the run folder, its log, and a half-written first checkpoint.
+    run = paths.runs["direct"]
+    (run / "checkpoints" / ".tmp_step_00000001_4242").mkdir(parents=True)
+    (run / "checkpoints" / ".tmp_step_00000001_4242" / "trainable.safetensors").write_bytes(b"\0" * 10)
+    (run / "log.jsonl").write_text('{"step": 1}\n')
+    res = _finetune_stage(cfg, paths, "direct", str(toy_dataset / "afp_masks"))
+    assert res["steps"] == 2 and Path(res["policy"]).is_dir()
+    assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
+
+
+def test_a_kill_inside_the_masker_checkpoint_save_does_not_block_the_rerun(tmp_path: Path, toy_dataset: Path) -> None:
+    from afp.demo.pipeline import _masker_train_stage
+
+    cfg = demo_config(True, {"masker": {"max_steps": 1, "batch_size": 1, "text_encoder": "hashing"}})
+    paths = DemoPaths(tmp_path / "demo")
+    paths.masker_set.parent.mkdir(parents=True)
+    os.symlink(toy_dataset, paths.masker_set)
+    half = paths.masker_run / "checkpoints" / ".step_000001.k3x9q2ab"  # masker checkpoints' mkdtemp name
+    half.mkdir(parents=True)
+    (half / "model.safetensors").write_bytes(b"\0" * 10)
+    res = _masker_train_stage(cfg, paths)
+    assert res["steps"] == 1 and Path(res["checkpoint"]).is_dir()
+    assert not half.exists()
+
+
+def test_a_safetensors_temporary_left_by_a_killed_store_writer_is_removed(tmp_path: Path) -> None:
+    import torch
+
+    store = MaskStore(tmp_path / "store", create=True)
+    store.write_episode(0, {"top": torch.full((2, 4, 4), 0.5)})
+    store.close()
+    left = tmp_path / "store" / ".tmpmMiPqf"  # what a SIGKILL inside save_file left (campaign case 5)
+    left.write_bytes(b"")
+    before = sorted(p.name for p in (tmp_path / "store").iterdir() if p != left)
+    MaskStore(tmp_path / "store", create=True).close()  # the next writer (a resumed `afp masks predict`)
+    assert sorted(p.name for p in (tmp_path / "store").iterdir()) == before
