@@ -167,6 +167,10 @@ def overlay_rgba(session: Session, frame: int) -> np.ndarray:
 class Handler(BaseHTTPRequestHandler):
     server_version = "afp-annotate/1"
     app: AnnotateApp  # set on the subclass made by make_server
+    timeout = 60  # seconds a connection may sit idle mid-request before its thread gives up on it
+    # http.server's default (HTTP/0.9) answers a malformed request line with a bare HTML body and no
+    # status line; as HTTP/1.0 the client gets a proper "400 Bad request syntax".
+    default_request_version = "HTTP/1.0"
 
     def log_message(self, fmt: str, *args: Any) -> None:  # quiet: the CLI prints the URL, not every GET
         pass
@@ -194,6 +198,9 @@ class Handler(BaseHTTPRequestHandler):
             n = int(self.headers.get("Content-Length") or 0)
         except ValueError:
             raise _HttpError(400, "bad Content-Length")
+        if n < 0:  # read(-1) would block until the client closes the connection
+            self.close_connection = True
+            raise _HttpError(400, f"bad Content-Length {n}")
         if n > MAX_BODY:
             # Read (and drop) a moderately oversized body so the client sees the 413 instead of a reset
             # connection; anything far larger is not read at all and the connection is closed.
@@ -329,6 +336,12 @@ class Handler(BaseHTTPRequestHandler):
                         "redo": self.post_redo, "instruction": self.post_instruction,
                         "propagate": self.post_propagate, "save": self.post_save, "open": self.post_open})
 
+    def _not_allowed(self) -> None:
+        self.close_connection = True  # any body is not read
+        self._error(405, f"method {self.command} not allowed (the API takes GET and POST)")
+
+    do_PUT = do_DELETE = do_PATCH = do_OPTIONS = _not_allowed
+
     def _ok(self) -> None:
         s = self.app.session
         self._json({"ok": True, "session": s.state() if s else None, "error": self.app.error})
@@ -411,10 +424,20 @@ class _HttpError(UserError):
         self.status, self.msg = status, msg
 
 
+class _Server(ThreadingHTTPServer):
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        """A client that hangs up mid-answer (e.g. after a 414) is not a server error worth a traceback."""
+        import sys
+
+        if isinstance(sys.exc_info()[1], (ConnectionError, TimeoutError)):
+            return
+        super().handle_error(request, client_address)
+
+
 def make_server(app: AnnotateApp, host: str = "127.0.0.1", port: int = 0) -> ThreadingHTTPServer:
     """A ready-to-serve server (``port=0`` picks a free one: read ``server.server_address``)."""
     handler = type("BoundHandler", (Handler,), {"app": app})
-    server = ThreadingHTTPServer((host, port), handler)
+    server = _Server((host, port), handler)
     server.daemon_threads = True
     return server
 

@@ -275,16 +275,17 @@ class Session:
         self._commit(lambda d: d.update(instruction=text))
 
     # -- masks ----------------------------------------------------------------------------------------
-    def points(self, frame: int, layer_id: str) -> list[tuple[float, float, int]]:
-        return [tuple(p) for p in self.doc["points"].get(str(frame), {}).get(layer_id, [])]  # type: ignore[misc]
+    def points(self, frame: int, layer_id: str, doc: dict | None = None) -> list[tuple[float, float, int]]:
+        doc = self.doc if doc is None else doc
+        return [tuple(p) for p in doc["points"].get(str(frame), {}).get(layer_id, [])]  # type: ignore[misc]
 
     def key_frames(self, layer_id: str | None = None) -> list[int]:
         with self.lock:
             return sorted(int(f) for f, per in self.doc["points"].items()
                           if (layer_id is None and per) or (layer_id in per and per[layer_id]))
 
-    def key_alpha(self, frame: int, layer_id: str) -> np.ndarray:
-        pts = self.points(frame, layer_id)
+    def key_alpha(self, frame: int, layer_id: str, doc: dict | None = None) -> np.ndarray:
+        pts = self.points(frame, layer_id, doc)
         prior = self.priors.get(f"{frame}:{layer_id}")
         h = hashlib.sha1(repr((frame, pts, self.segmenter.name)).encode())
         if prior is not None:
@@ -302,12 +303,14 @@ class Session:
                 self._key_cache.popitem(last=False)
         return alpha
 
-    def layer_mask(self, frame: int, layer_id: str) -> np.ndarray:
+    def layer_mask(self, frame: int, layer_id: str, doc: dict | None = None,
+                   propagated: dict[str, np.ndarray] | None = None) -> np.ndarray:
+        """One layer's mask; ``doc``/``propagated`` pin a snapshot (a save must not mix two edits)."""
         frame = self._check_frame(frame)
-        if self.points(frame, layer_id):
-            return self.key_alpha(frame, layer_id)
+        if self.points(frame, layer_id, doc):
+            return self.key_alpha(frame, layer_id, doc)
         with self.lock:
-            prop = self.propagated.get(layer_id)
+            prop = (self.propagated if propagated is None else propagated).get(layer_id)
         if prop is not None:
             return prop[frame].astype(np.float32)
         return np.zeros(self.source.size, np.float32)
@@ -322,7 +325,8 @@ class Session:
     def propagate(self, progress: Callable[[int, int, str], None] | None = None) -> None:
         """Propagate every layer that has key frames; layers without any get all-zero masks."""
         with self.lock:
-            layers = [l["id"] for l in self.doc["layers"]]
+            doc = self.doc  # a snapshot: edits replace self.doc, never change it in place
+            layers = [l["id"] for l in doc["layers"]]
             digest = self.points_digest()
             plan = {lid: self.key_frames(lid) for lid in layers}
         if not any(plan.values()):
@@ -335,7 +339,7 @@ class Session:
             if not frames:
                 results[lid] = np.zeros((n, h, w), np.float16)
                 continue
-            keys = {f: KeyFrame(self.key_alpha(f, lid), tuple(self.points(f, lid))) for f in frames}
+            keys = {f: KeyFrame(self.key_alpha(f, lid, doc), tuple(self.points(f, lid, doc))) for f in frames}
 
             def sub(done: int, total: int, msg: str, _base=done_layers) -> None:
                 if progress:
@@ -359,29 +363,32 @@ class Session:
                 "segmenter_checkpoint": getattr(self.segmenter, "checkpoint", None),
                 "propagator_checkpoint": getattr(self.propagator, "checkpoint", None)}
 
-    def all_masks(self) -> dict[str, np.ndarray]:
+    def all_masks(self, doc: dict | None = None, propagated: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """Layer name -> [T, H, W] float32 for export: key frames from points, the rest propagated."""
         n = self.source.n_frames
         with self.lock:
-            layers = list(self.doc["layers"])
+            doc = self.doc if doc is None else doc
+            propagated = self.propagated if propagated is None else propagated
+            layers = list(doc["layers"])
         out = {}
         for layer in layers:
             arr = np.zeros((n, *self.source.size), np.float32)
             for f in range(n):
-                arr[f] = self.layer_mask(f, layer["id"])
+                arr[f] = self.layer_mask(f, layer["id"], doc, propagated)
             out[layer["name"]] = arr
         return out
 
     def save(self, *, mask_store: bool = False) -> dict:
         """Write the episode (and optionally the mask store). Concurrent saves are serialised by export."""
-        with self.lock:
+        with self.lock:  # one snapshot: edits made while the masks are computed belong to the next save
             doc = copy.deepcopy(self.doc)
+            propagated = self.propagated  # replaced, never changed in place, by propagate()
             stale = self.propagation_stale()
             if not self.key_frames():
                 raise SessionError("nothing to save yet: no layer has any points")
             if not self.propagated and self.source.n_frames > 1 and len(self.key_frames()) < self.source.n_frames:
                 raise SessionError("propagate before saving: frames without key frames have no masks yet")
-        masks = self.all_masks()
+        masks = self.all_masks(doc, propagated)
         meta = {
             "format": "afp-annotation", "version": 1, "tool": "afp annotate",
             "source": self.source.describe() | {"n_frames": self.source.n_frames, "size": list(self.source.size)},
@@ -397,7 +404,7 @@ class Session:
         folder = export_episode(self.out_dir, self.scenario, self.episode, self.source.frame, self.source.n_frames,
                                 masks, doc["instruction"], meta)
         result = {"folder": str(folder), "frames": self.source.n_frames, "layers": list(masks),
-                  "backends": self.backends(), "propagation_stale": stale}
+                  "backends": self.backends(), "propagation_stale": stale, "save_id": meta["save_id"]}
         if mask_store:
             if self.store is None:
                 raise SessionError("no mask store configured (start with --mask-store DIR, or open a LeRobot dataset)")
