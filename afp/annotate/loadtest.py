@@ -136,6 +136,15 @@ def run_load(url: str, *, clients: int = 8, seconds: float = 10.0, seed: int = 0
     def client(i: int) -> None:
         rng = random.Random(seed * 1000 + i)
         j = {"Content-Type": "application/json"}
+        try:  # every bad request at least once (spread over the clients), then the random mix
+            for name, method, path, headers, body, ok in bad[i::clients]:
+                st, b = _request(host, port, method, path, headers, body)
+                note(name, st, b, ok)
+            for kind, data, ok_raw in _RAW[i::clients]:
+                note(kind, _raw(host, port, data), b"", {ok_raw})
+        except (OSError, http.client.HTTPException) as e:
+            with lock:
+                res.failures.append(f"client {i}: {e.__class__.__name__}: {e}")
         while time.monotonic() < deadline:
             r = rng.random()
             try:

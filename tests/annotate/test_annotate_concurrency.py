@@ -78,7 +78,9 @@ def test_eight_clients_editing_saving_and_attacking_at_once(frames_dir: Path, tm
         kinds = {k for k, _ in r.requests}
         assert {"add point", "undo", "state", "image"} <= kinds and r.total() > 40
         assert r.saves, "no save succeeded during the load"
-        assert any(k.startswith("oversized") for k in kinds) and any("dotdot" in k for k in kinds)
+        from afp.annotate.loadtest import _RAW, bad_requests
+
+        assert {b[0] for b in bad_requests("x")} | {raw[0] for raw in _RAW} <= kinds  # each bad request sent
         st = c.get("/api/state")  # still serving
         assert st["_status"] == 200 and st["ok"]
         check_final_save(c, out, store, "kitchen/ep_000")
