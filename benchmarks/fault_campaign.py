@@ -57,7 +57,7 @@ def _afp(*args: str) -> list[str]:
 
 def is_temporary(name: str) -> bool:
     """Names afp's writers use while a write is in flight (atomic files, checkpoint folders, caches)."""
-    return (name.startswith(".tmp_step_") or bool(re.match(r"^\.tmp[A-Za-z0-9]{6}$", name))  # Rust tempfile's or name.startswith(".latest.") or name.endswith(".tmp.npz")
+    return (name.endswith(".writing") or name.startswith(".tmp_step_") or bool(re.match(r"^\.tmp[A-Za-z0-9]{6}$", name))  # Rust tempfile's or name.startswith(".latest.") or name.endswith(".tmp.npz")
             or (name.startswith(".") and (name.endswith(".tmp") or ".tmp-" in name))
             or bool(re.match(r"^\.[^.].*\.[a-z0-9_]{8}$", name)))  # tempfile.mkdtemp(prefix=".<name>.")
 

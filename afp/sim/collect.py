@@ -8,7 +8,7 @@ so the dataset does not depend on how many workers ran.
 Resumable: every attempted seed leaves a file in ``<out>.partial/`` (the rendered episode, or a small
 failure marker). Re-running the same command reuses them and only simulates the seeds still missing;
 the LeRobot dataset (``<out>``) and its mask store (``<out>/afp_masks``) are written at the end from that
-cache, which is then removed.
+cache (into ``.<out>.writing``, renamed to ``<out>`` when whole), which is then removed.
 
 Image storage: dtype ``"image"`` (lossless PNG inside the parquet files), not ``"video"``. At 128 px a
 frame is ~20 kB, demonstrations stay small, no video encoder is needed, and masks line up with frames
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import shutil
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -26,6 +27,7 @@ from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
+from afp.atomic import atomic_write_text
 from afp.constants import MASK_STORE_DIRNAME, image_feature_key
 from afp.errors import UserError
 from afp.sim.scene import check_setting
@@ -139,7 +141,7 @@ def _prepare_cache(out: Path, config: CollectConfig) -> Path:
                 "delete it or choose another --out"
             )
     else:
-        key_path.write_text(json.dumps(config.cache_key(), indent=2))
+        atomic_write_text(key_path, json.dumps(config.cache_key(), indent=2))  # a kill must not leave half of it
     return cache
 
 
@@ -207,13 +209,22 @@ def collect(
             f"(seeds {config.seed}..{config.seed + len(attempted) - 1}); the expert fails too often on {task.name} "
             f"({setting}). Raise --max-attempts; finished seeds stay cached in {cache}"
         )
-    frames = _write_dataset(task, config, cache, kept, out, repo_id or f"afp-sim/{task.name}_{setting}")
+    # Built under a temporary name and renamed into place when whole: a kill while writing must not leave
+    # a half dataset at `out` (the rerun would refuse it as existing); the rerun removes the leftover.
+    building = out.with_name(f".{out.name}.writing")
+    shutil.rmtree(building, ignore_errors=True)
+    frames = _write_dataset(task, config, cache, kept, building, repo_id or f"afp-sim/{task.name}_{setting}")
     report = CollectReport(
         out=str(out), task=task.name, setting=setting, episodes=len(kept), frames=frames, failures=len(failed),
         attempted_seeds=attempted, kept_seeds=kept, failed_seeds=failed, reused_from_cache=reused,
         cameras=list(config.cameras), size=config.size, instruction=task.instruction,
     )  # fmt: skip
-    (out / "afp_sim.json").write_text(json.dumps(asdict(report), indent=2))
+    (building / "afp_sim.json").write_text(json.dumps(asdict(report), indent=2))
+    from afp.atomic import fsync_dir, fsync_tree
+
+    fsync_tree(building)
+    os.replace(building, out)
+    fsync_dir(out.parent)
     if not keep_cache:
         shutil.rmtree(cache, ignore_errors=True)
     return report

@@ -3,6 +3,8 @@
 - The demo's fine-tune and masker stages decided "resume" from the mere existence of ``checkpoints/``,
   which a save creates before its temporary; a SIGKILL inside the first save left only that temporary,
   and every rerun of the demo then stopped with "--resume: no checkpoint" until ``--fresh``.
+- ``afp sim collect`` wrote its dataset in place: a kill while writing left a half dataset at ``--out``,
+  and the rerun refused it ("already exists; pass --overwrite").
 - safetensors' ``save_file`` writes a ``.tmpXXXXXX`` file beside its target first; a kill inside a mask
   store write left it in the store for good (the store removed only its own temporaries' names).
 """
@@ -11,6 +13,8 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+
+import pytest
 
 from afp.demo.config import demo_config
 from afp.demo.pipeline import DemoPaths, _finetune_stage
@@ -60,3 +64,24 @@ def test_a_safetensors_temporary_left_by_a_killed_store_writer_is_removed(tmp_pa
     before = sorted(p.name for p in (tmp_path / "store").iterdir() if p != left)
     MaskStore(tmp_path / "store", create=True).close()  # the next writer (a resumed `afp masks predict`)
     assert sorted(p.name for p in (tmp_path / "store").iterdir()) == before
+
+
+def test_a_collect_killed_while_writing_its_dataset_resumes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import afp.sim.collect as col
+
+    real = col._write_dataset
+
+    def dies_after_writing(*args, **kwargs):
+        real(*args, **kwargs)
+        raise KeyboardInterrupt  # stands for the SIGKILL: dataset written, not yet in place
+
+    out = tmp_path / "data"
+    config = col.CollectConfig("lift", 1, "id", ("agentview",), 32, seed=0)
+    monkeypatch.setattr(col, "_write_dataset", dies_after_writing)
+    with pytest.raises(KeyboardInterrupt):
+        col.collect(config, out)
+    assert not out.exists() and (tmp_path / ".data.writing").is_dir() and (tmp_path / "data.partial").is_dir()
+    monkeypatch.setattr(col, "_write_dataset", real)
+    report = col.collect(config, out)  # the same command again
+    assert report.reused_from_cache == 1 and report.episodes == 1 and (out / "afp_sim.json").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
