@@ -81,10 +81,12 @@ def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:
         data={"root": str(paths.masker_set), "short_side": cfg.data.size, "crop": False, "val_fraction": 0.25,
               "clips_per_episode": 8, "speed_min": 1.0, "speed_max": 3.0},
     )  # fmt: skip
-    # Resume only from a finished checkpoint; a run killed before (or during) its first save starts over.
-    resume = any((paths.masker_run / "checkpoints").glob("step_*"))
-    if paths.masker_run.exists() and not resume:
+    from afp.masker.checkpoint import latest_checkpoint
+
+    # Not `checkpoints/` existing: a kill inside the first save leaves only a temporary there.
+    if paths.masker_run.exists() and latest_checkpoint(paths.masker_run) is None:
         shutil.rmtree(paths.masker_run)
+    resume = latest_checkpoint(paths.masker_run) is not None
     result = train(tc, resume=resume)
     val = result.val or {}
     return {"checkpoint": str(result.checkpoint), "steps": result.steps, "backbone": result.weights_source,
