@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from afp.errors import UserError
 
@@ -48,6 +48,10 @@ class AFPConfig(_Strict):
     eps: float = Field(0.01, ge=0, description="samples whose pooled mask sums below eps are left out")
     detach_normaliser: bool = False
     monitor: bool = Field(False, description="mode=off: still measure L_AFP each step (no gradient), for comparisons")
+    pcgrad_every: int = Field(
+        1, ge=1, description="1 = exact PCGrad every step (default). K > 1 is an APPROXIMATION: the exact two-gradient "
+        "step every K-th step and, between, one weighted backward with that step's coefficients (no conflict check); "
+        "mode=pcgrad and grad_accum=1 only")
 
     @field_validator("mode", mode="before")
     @classmethod
@@ -95,6 +99,16 @@ class FinetuneConfig(_Strict):
         if not (v == "cpu" or v.startswith("cuda") or v == "mps"):
             raise ValueError(f"device must be cpu, cuda[:N] or mps, got {v!r}")
         return v
+
+    @model_validator(mode="after")
+    def _kstep_needs_pcgrad(self) -> "FinetuneConfig":
+        if self.afp.pcgrad_every > 1 and self.afp.mode != "pcgrad":
+            raise ValueError(f"afp.pcgrad_every={self.afp.pcgrad_every} applies to afp.mode=pcgrad only; "
+                             "set afp.pcgrad_every=1 or afp.mode=pcgrad")
+        if self.afp.pcgrad_every > 1 and self.grad_accum > 1:
+            raise ValueError("afp.pcgrad_every > 1 does not combine with grad_accum > 1 (the weighted steps would "
+                             "still need both gradients accumulated); set one of them to 1")
+        return self
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.model_dump(mode="json"), sort_keys=False)

@@ -41,7 +41,16 @@ from afp.data import MaskedLeRobotDataset, ShardedStepBatches, load_metadata
 from afp.errors import UserError
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp.mask_store import mask_feature_key
-from afp.pcgrad import Gram, afp_backward, combine, gramian, is_conflict, pcgrad_coefficients, take_grads
+from afp.pcgrad import (
+    Gram,
+    PCGradSchedule,
+    afp_backward,
+    combine,
+    gramian,
+    is_conflict,
+    pcgrad_coefficients,
+    take_grads,
+)
 from afp.plugins import get_adapter
 from afp.protocol import adapter_info, check_attention
 
@@ -251,6 +260,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     )
 
     start = 0
+    # afp.pcgrad_every > 1: the approximate K-step option (afp.pcgrad.PCGradSchedule); None = exact PCGrad.
+    kstep = PCGradSchedule(cfg.afp.pcgrad_every) if cfg.afp.active and cfg.afp.pcgrad_every > 1 else None
     log_path = out / "log.jsonl"
     trace_path = out / "ranks" / f"rank{ctx.rank}.jsonl"
     if resume:
@@ -262,6 +273,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         _check_resume_config(state.config, cfg)
         start = state.step
         projections_total = int(state.extra.get("projections", 0))
+        if kstep is not None and "pcgrad_schedule" in state.extra:
+            kstep.load_state_dict(state.extra["pcgrad_schedule"])
         log(f"resumed from {ckpt} at step {start}")
         if ctx.main:
             rows = [r for r in read_jsonl(log_path) if r.get("step", 0) <= start]
@@ -307,7 +320,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             states = gathered
         if ctx.main:
             save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
-                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
+                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections,
+                                   **({"pcgrad_schedule": kstep.state_dict()} if kstep is not None else {})},
                             keep=cfg.keep_checkpoints, rng_states=states if ctx.active else None)
         if ctx.active:
             dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
@@ -344,7 +358,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                     break  # a terminal's Ctrl-C also reaches loader workers; the state after `step` is intact
                 t0 = time.perf_counter()
                 stats, agreed_stop = _train_step(adapter, policy, item["micro"], item["indices"], cameras, cfg, named, params, optimizer,
-                                                 scheduler, step, device, ctx, stop)
+                                                 scheduler, step, device, ctx, stop, kstep=kstep)
                 stats["step_time"] = time.perf_counter() - t0
                 result.projections += int(stats.get("projected", 0) or 0)
                 window.add(**stats)
@@ -478,7 +492,8 @@ def _accumulate(acc: list | None, grads: list) -> list:
 def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any]], indices: list[list[int]],
                 cameras: list[str],
                 cfg: FinetuneConfig, named: list, params: list, optimizer: torch.optim.Optimizer, scheduler: Any,
-                step: int, device: torch.device, ctx: DistContext, stop: "_StopSignals") -> tuple[dict[str, float], bool]:
+                step: int, device: torch.device, ctx: DistContext, stop: "_StopSignals",
+                kstep: PCGradSchedule | None = None) -> tuple[dict[str, float], bool]:
     """One optimiser step over this rank's micro-batches; returns the stats and whether to stop (agreed).
 
     The update is the one a single process makes on the step's whole batch (``batch_size * grad_accum``
@@ -552,8 +567,9 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
         if active:
             s_afp = gl.n_used * ctx.world / kept_total if kept_total > 0 else 0.0
             try:  # under torch.distributed afp_backward averages both gradients over ranks before projecting
-                pc = afp_backward(out.action_loss * s_act, gl.loss * s_afp, named, lam=cfg.afp.lam,
-                                  mode=cfg.afp.mode)  # type: ignore[arg-type]
+                pc = (kstep.backward(out.action_loss * s_act, gl.loss * s_afp, named, lam=cfg.afp.lam) if kstep is not None
+                      else afp_backward(out.action_loss * s_act, gl.loss * s_afp, named, lam=cfg.afp.lam,
+                                        mode=cfg.afp.mode))  # type: ignore[arg-type]
             except FloatingPointError as e:
                 raise TrainingError(f"step {step}: {e}; stopping (last checkpoint kept)") from e
             if cfg.afp.mode == "pcgrad":

@@ -113,3 +113,50 @@ def test_state_round_trip_and_bad_input():
     act, afp = _losses(model, 3)
     with pytest.raises(FloatingPointError):
         resumed.backward(act * float("nan"), afp, model.parameters(), lam=0.5)
+
+
+# -- the trainer's afp.pcgrad_every ------------------------------------------------------------------------------
+
+
+def _act_cfg(dataset, out, steps: int, *extra: str):
+    from afp.config import load_config
+
+    tiny = ["policy.dim_model=32", "policy.n_heads=4", "policy.dim_feedforward=64", "policy.n_encoder_layers=1",
+            "policy.chunk_size=4", "policy.n_action_steps=4"]
+    return load_config(options={"adapter": "act", "dataset": str(dataset), "output_dir": str(out), "steps": steps,
+                                "batch_size": 4}, sets=[*tiny, "afp.lam=10", "log_every=1", "save_every=3", *extra])
+
+
+def test_trainer_kstep_runs_its_cycle_and_resumes_in_it(toy_dataset, tmp_path):
+    """afp.pcgrad_every=3 in the trainer: exact steps (1, 4) log the cosine, the weighted steps between do not;
+    a run stopped at step 4 (mid-cycle) and resumed ends bit for bit where the straight run ends."""
+    import json
+
+    from safetensors.torch import load_file
+
+    from afp.trainer import finetune
+
+    def weights(out):
+        return load_file(str(out / "checkpoints" / "step_00000005" / "trainable.safetensors"))
+
+    straight, split = tmp_path / "k3", tmp_path / "split"
+    finetune(_act_cfg(toy_dataset, straight, 5, "afp.pcgrad_every=3"), progress=False)
+    rows = [json.loads(x) for x in (straight / "log.jsonl").read_text().splitlines()]
+    assert ["cosine" in r for r in rows] == [True, False, False, True, False]
+    assert all("projection_rate" in r for r in rows)  # weighted steps report the decision they reuse
+    assert finetune(_act_cfg(toy_dataset, split, 5, "afp.pcgrad_every=3"), progress=False, stop_after=4).interrupted
+    finetune(_act_cfg(toy_dataset, split, 5, "afp.pcgrad_every=3"), progress=False, resume=True)
+    a, b = weights(straight), weights(split)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.parametrize("extra,match", [(["afp.pcgrad_every=0"], "pcgrad_every"),
+                                         (["afp.pcgrad_every=4", "afp.mode=weighted"], "mode=pcgrad only"),
+                                         (["afp.pcgrad_every=4", "grad_accum=2"], "grad_accum")])
+def test_kstep_config_errors_name_the_fix(tmp_path, extra, match):
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match=match):
+        _act_cfg(tmp_path, tmp_path / "out", 2, *extra)
