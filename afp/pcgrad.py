@@ -30,6 +30,7 @@ zero gradient, as under DDP.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass
 from typing import Iterable, Literal, NamedTuple, Sequence
 
@@ -39,6 +40,7 @@ import torch.distributed as dist
 from afp.grounding import GroundingLoss
 
 Mode = Literal["pcgrad", "weighted"]
+Route = Literal["two-pass", "batched"]
 Grads = list["torch.Tensor | None"]
 
 
@@ -214,6 +216,43 @@ def _combine_chunk(params: Sequence[torch.Tensor], g_act: Grads, g_afp: Grads, c
         torch._foreach_add_(existing, adds)
 
 
+# Parameter lists whose batched backward worked (True) or failed (False), by the parameters' ids: the first
+# batched call on a list keeps the graph so that it can fall back to two passes if vmap refuses an op.
+_BATCHED_OK: dict[tuple[int, ...], bool] = {}
+
+
+def take_grads_batched(action_loss: torch.Tensor, afp_loss: torch.Tensor,
+                       params: Sequence[torch.Tensor]) -> tuple[Grads, Grads] | None:
+    """Both losses' gradients from ONE backward pass vmapped over the two losses (``is_grads_batched``).
+
+    Same arithmetic as two :func:`take_grads` calls (two backward passes): the engine walks the graph once with
+    every op batched over the pair, so the FLOPs are those of two passes but each kernel runs once on twice the
+    data (fewer launches and Python/dispatcher overhead; what a GPU gains from). Returns ``None`` -- the graph
+    still intact, so the caller takes two passes -- when vmap cannot batch some op of the graph (e.g. a custom
+    ``autograd.Function`` without a vmap rule); that is decided on the first call for a parameter list and
+    remembered (a warning says why once). A parameter reached by only one loss gets zeros for the other.
+    """
+    key = tuple(id(p) for p in params)
+    known = _BATCHED_OK.get(key)
+    if known is False:
+        return None
+    dt = torch.promote_types(action_loss.dtype, afp_loss.dtype)
+    pair = torch.stack([action_loss.to(dt), afp_loss.to(action_loss.device, dt)])
+    eye = torch.eye(2, dtype=pair.dtype, device=pair.device)
+    try:
+        grads = torch.autograd.grad(pair, list(params), grad_outputs=eye, is_grads_batched=True,
+                                    retain_graph=known is None, allow_unused=True)
+    except RuntimeError as e:
+        if known:  # the graph may be half freed: no fallback possible (a new model with recycled ids?)
+            raise
+        _BATCHED_OK[key] = False
+        warnings.warn(f"afp: the batched PCGrad backward is not available for this model ({str(e).splitlines()[0]}); "
+                      "using two backward passes", stacklevel=3)
+        return None
+    _BATCHED_OK[key] = True
+    return [None if g is None else g[0] for g in grads], [None if g is None else g[1] for g in grads]
+
+
 def _distributed() -> bool:
     return dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
 
@@ -263,16 +302,21 @@ def _weighted_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Se
 
 
 def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Sequence[torch.Tensor], lam: float,
-                    mode: Mode) -> tuple[PCGradStats, float]:
+                    mode: Mode, route: Route = "two-pass") -> tuple[PCGradStats, float]:
     """The two-gradient step; also returns the projection ratio ``g_act . g_afp / |g_act|^2`` (0 if none)."""
     losses = _loss_pair(action_loss, afp_loss)
+    both = action_loss.requires_grad and afp_loss.requires_grad
+    pair = take_grads_batched(action_loss, afp_loss, ps) if route == "batched" and both else None
     # backward() would fire post-accumulate-grad hooks (e.g. an optimiser stepping in backward) with the action
     # gradient alone; parameters carrying such hooks take the general route, which fires none (as before).
-    if (not _distributed() and action_loss.requires_grad
+    if (pair is None and not _distributed() and action_loss.requires_grad
             and all(p.grad is None and getattr(p, "_post_accumulate_grad_hooks", None) is None for p in ps)):
         return _exact_backward_into_grad(action_loss, afp_loss, ps, lam, mode, losses)
-    g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
-    g_afp = take_grads(afp_loss, ps, retain_graph=False)
+    if pair is not None:
+        g_act, g_afp = pair
+    else:
+        g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
+        g_afp = take_grads(afp_loss, ps, retain_graph=False)
     if _distributed():
         g_act, g_afp = _all_reduce_mean(ps, g_act), _all_reduce_mean(ps, g_afp)
     gram_t = gramian(g_act, g_afp)
@@ -348,20 +392,25 @@ def afp_backward(
     params: Iterable[torch.nn.Parameter] | Iterable[tuple[str, torch.nn.Parameter]],
     lam: float,
     mode: Mode = "pcgrad",
+    route: Route = "two-pass",
 ) -> PCGradStats:
     """Backward of ``L_act + lam * L_AFP`` with one-sided PCGrad (``mode="pcgrad"``) or plain weighting.
 
     ``mode="weighted"`` runs a single backward of the weighted sum (the cheap option); ``"pcgrad"``
-    needs the two gradients separately (two backward passes through the shared graph). One device sync
-    per call: the losses' finiteness and the Gramian come back to the host together. Non-finite losses or
-    gradients raise :class:`FloatingPointError` and leave ``p.grad`` untouched.
+    needs the two gradients separately: ``route="two-pass"`` (default) runs two backward passes through the
+    shared graph, ``route="batched"`` one pass vmapped over the two losses (:func:`take_grads_batched`; the same
+    gradients, falls back to two passes where vmap cannot batch the graph). One device sync per call: the losses'
+    finiteness and the Gramian come back to the host together. Non-finite losses or gradients raise
+    :class:`FloatingPointError` and leave ``p.grad`` untouched.
     """
     afp_loss, lam = _validate(action_loss, afp_loss, lam, mode)
+    if route not in ("two-pass", "batched"):
+        raise ValueError(f"route must be 'two-pass' or 'batched', got {route!r}")
     ps = _params(params)
     if mode == "weighted" and not _distributed():
         _weighted_backward(action_loss, afp_loss, ps, 1.0, lam)
         return PCGradStats(float("nan"), False, float("nan"), float("nan"), float("nan"))
-    return _exact_backward(action_loss, afp_loss, ps, lam, mode)[0]
+    return _exact_backward(action_loss, afp_loss, ps, lam, mode, route)[0]
 
 
 class PCGradSchedule:

@@ -117,6 +117,10 @@ def _worker(rank: int, world: int, port: int, out: dict) -> None:
         act, aux = _step(model, x[shard], y[shard], z)
         stats = afp_backward(act, aux, list(model.parameters()), lam=0.5)
         out[rank] = (model.weight.grad.clone(), model.bias.grad.clone(), stats.projected, stats.cosine)
+        model.zero_grad(set_to_none=True)
+        act, aux = _step(model, x[shard], y[shard], z)
+        batched = afp_backward(act, aux, list(model.parameters()), lam=0.5, route="batched")
+        out[f"batched{rank}"] = (model.weight.grad.clone(), model.bias.grad.clone(), batched.projected, batched.cosine)
     finally:
         dist.destroy_process_group()
 
@@ -135,7 +139,7 @@ def test_distributed_two_processes_equal_one_process_on_combined_batch():
         out = manager.dict()
         mp.start_processes(_worker, args=(2, _free_port(), out), nprocs=2, start_method="spawn", join=True)
         results = dict(out)
-    for rank in (0, 1):
+    for rank in (0, 1, "batched0", "batched1"):  # both routes decide on the global batch
         wg, bg, projected, cosine = results[rank]
         assert torch.allclose(wg, model.weight.grad, atol=1e-6)
         assert torch.allclose(bg, model.bias.grad, atol=1e-6)
@@ -345,3 +349,79 @@ def test_post_accumulate_grad_hooks_never_see_the_action_gradient_alone():
     p.register_post_accumulate_grad_hook(lambda t: seen.append(t.grad.clone()))
     afp_backward(act, aux, [p], lam=0.7)
     assert seen == [] and torch.allclose(p.grad, expected, atol=1e-6)
+
+
+# -- the batched route: one backward vmapped over the two losses -------------------------------------------------
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("name,build", _graph_cases())
+def test_batched_route_equals_two_passes(name, build, dtype):
+    """Same gradients, None-ness and decision as the two-pass route on the aliasing / unused cases."""
+    lam = 0.7
+    a, b, c, t = _leaves(dtype, 5)
+    ref = afp_backward(*build(a, b, c, t), [a, b, c], lam=lam)
+    want = [None if p.grad is None else p.grad.clone() for p in (a, b, c)]
+    for p in (a, b, c):
+        p.grad = None
+    got = afp_backward(*build(a, b, c, t), [a, b, c], lam=lam, route="batched")
+    assert got.projected is ref.projected
+    assert got.cosine == pytest.approx(ref.cosine, rel=1e-6, abs=1e-9)
+    tol = 1e-6 if dtype == torch.float32 else 1e-2
+    for w, p in zip(want, (a, b, c)):
+        assert (w is None) == (p.grad is None)
+        if w is not None:
+            assert p.grad.dtype == dtype and torch.allclose(p.grad.double(), w.double(), rtol=tol, atol=tol)
+
+
+def test_batched_route_on_a_network_equals_two_passes():
+    """A small MLP with a shared trunk (the shape of our hosts: both losses through the same layers)."""
+    nets = []
+    for route in ("two-pass", "batched"):
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(6, 16), torch.nn.GELU(), torch.nn.LayerNorm(16), torch.nn.Linear(16, 3))
+        x, y = torch.randn(10, 6), torch.randn(10, 3)
+        h = net[:3](x)
+        act = ((net[3](h) - y) ** 2).mean()
+        aux = -((net[3](h) - y) ** 2).mean() * 0.3 + h.softmax(-1)[:, 0].mean()
+        stats = afp_backward(act, aux, net.named_parameters(), lam=0.5, route=route)
+        nets.append((stats, [p.grad for p in net.parameters()]))
+    (s1, g1), (s2, g2) = nets
+    assert s1.projected and s2.projected and s1.dot == pytest.approx(s2.dot, rel=1e-5)
+    for x, y in zip(g1, g2):
+        assert torch.allclose(x, y, rtol=1e-5, atol=1e-7)
+
+
+class _NoVmap(torch.autograd.Function):
+    """A backward with data-dependent control flow, which vmap refuses: the batched route cannot run through it."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x * 2
+
+    @staticmethod
+    def backward(ctx, g):
+        return g * 2 if bool((g != 0).any()) else g
+
+
+def test_batched_route_falls_back_to_two_passes_with_a_warning():
+    from afp import pcgrad
+
+    a, b, c, t = _leaves(torch.float32, 9)
+
+    def build():
+        h = _NoVmap.apply(a)
+        return ((h - t) ** 2).sum(), -((h + b) ** 2).sum()
+
+    afp_backward(*build(), [a, b], lam=0.7)
+    want = [a.grad.clone(), b.grad.clone()]
+    a.grad = b.grad = None
+    with pytest.warns(UserWarning, match="two backward passes"):
+        afp_backward(*build(), [a, b], lam=0.7, route="batched")
+    assert pcgrad._BATCHED_OK[(id(a), id(b))] is False
+    assert torch.equal(a.grad, want[0]) and torch.equal(b.grad, want[1])
+    a.grad = b.grad = None
+    afp_backward(*build(), [a, b], lam=0.7, route="batched")  # remembered: no second try, no warning
+    assert torch.equal(a.grad, want[0])
+    with pytest.raises(ValueError, match="route"):
+        afp_backward(*build(), [a, b], lam=0.7, route="vmap")  # type: ignore[arg-type]
