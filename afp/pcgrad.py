@@ -149,6 +149,31 @@ def gramian(g_act: Grads, g_afp: Grads) -> torch.Tensor:
     return torch.stack([torch.stack(t).sum() if t else zero for t in terms])
 
 
+def gramian_stacked(pairs: Sequence[torch.Tensor | None]) -> torch.Tensor:
+    """:func:`gramian` of gradients held as ``[2, *shape]`` blocks (row 0 action, row 1 AFP), e.g. from
+    :func:`take_grads_batched`: one ``[2, n] @ [n, 2]`` product per block reads each gradient once for all three
+    terms (three dots read them four times). Accumulated in float32 (float64 for float64 blocks) as :func:`gramian`.
+    """
+    total = None
+    small: dict[tuple, list[torch.Tensor]] = {}
+    for g in pairs:
+        if g is None:
+            continue
+        flat = g.reshape(2, -1).to(_acc_dtype(g))
+        if flat.shape[1] < _SMALL_BLOCK:
+            small.setdefault((flat.dtype, flat.device), []).append(flat)
+            continue
+        m = (flat @ flat.T).to(torch.float64)
+        total = m if total is None else total + m
+    for blocks in small.values():
+        flat = torch.cat(blocks, dim=1)
+        m = (flat @ flat.T).to(torch.float64)
+        total = m if total is None else total + m
+    if total is None:
+        return torch.zeros(3, dtype=torch.float64)
+    return torch.stack([total[0, 0], total[0, 1], total[1, 1]])
+
+
 def is_conflict(gram: Gram) -> bool:
     """Whether the AFP gradient opposes a non-zero action gradient (PCGrad then projects it)."""
     return gram.act_afp < 0 and gram.act_act > 0
@@ -222,7 +247,7 @@ _BATCHED_OK: dict[tuple[int, ...], bool] = {}
 
 
 def take_grads_batched(action_loss: torch.Tensor, afp_loss: torch.Tensor,
-                       params: Sequence[torch.Tensor]) -> tuple[Grads, Grads] | None:
+                       params: Sequence[torch.Tensor]) -> Grads | None:
     """Both losses' gradients from ONE backward pass vmapped over the two losses (``is_grads_batched``).
 
     Same arithmetic as two :func:`take_grads` calls (two backward passes): the engine walks the graph once with
@@ -230,7 +255,8 @@ def take_grads_batched(action_loss: torch.Tensor, afp_loss: torch.Tensor,
     data (fewer launches and Python/dispatcher overhead; what a GPU gains from). Returns ``None`` -- the graph
     still intact, so the caller takes two passes -- when vmap cannot batch some op of the graph (e.g. a custom
     ``autograd.Function`` without a vmap rule); that is decided on the first call for a parameter list and
-    remembered (a warning says why once). A parameter reached by only one loss gets zeros for the other.
+    remembered (a warning says why once). Each block is ``[2, *p.shape]`` (row 0 the action gradient, row 1
+    the AFP gradient); a parameter reached by only one loss gets zeros in the other row.
     """
     key = tuple(id(p) for p in params)
     known = _BATCHED_OK.get(key)
@@ -250,7 +276,7 @@ def take_grads_batched(action_loss: torch.Tensor, afp_loss: torch.Tensor,
                       "using two backward passes", stacklevel=3)
         return None
     _BATCHED_OK[key] = True
-    return [None if g is None else g[0] for g in grads], [None if g is None else g[1] for g in grads]
+    return list(grads)
 
 
 def _distributed() -> bool:
@@ -306,20 +332,22 @@ def _exact_backward(action_loss: torch.Tensor, afp_loss: torch.Tensor, ps: Seque
     """The two-gradient step; also returns the projection ratio ``g_act . g_afp / |g_act|^2`` (0 if none)."""
     losses = _loss_pair(action_loss, afp_loss)
     both = action_loss.requires_grad and afp_loss.requires_grad
-    pair = take_grads_batched(action_loss, afp_loss, ps) if route == "batched" and both else None
+    stacked = take_grads_batched(action_loss, afp_loss, ps) if route == "batched" and both else None
     # backward() would fire post-accumulate-grad hooks (e.g. an optimiser stepping in backward) with the action
     # gradient alone; parameters carrying such hooks take the general route, which fires none (as before).
-    if (pair is None and not _distributed() and action_loss.requires_grad
+    if (stacked is None and not _distributed() and action_loss.requires_grad
             and all(p.grad is None and getattr(p, "_post_accumulate_grad_hooks", None) is None for p in ps)):
         return _exact_backward_into_grad(action_loss, afp_loss, ps, lam, mode, losses)
-    if pair is not None:
-        g_act, g_afp = pair
+    if stacked is not None:
+        g_act, g_afp = [None if g is None else g[0] for g in stacked], [None if g is None else g[1] for g in stacked]
     else:
         g_act = take_grads(action_loss, ps, retain_graph=afp_loss.requires_grad)
         g_afp = take_grads(afp_loss, ps, retain_graph=False)
     if _distributed():
         g_act, g_afp = _all_reduce_mean(ps, g_act), _all_reduce_mean(ps, g_afp)
-    gram_t = gramian(g_act, g_afp)
+        stacked = None
+    gram_t = gramian(g_act, g_afp) if stacked is None else gramian_stacked(stacked)
+    stacked = None  # combine(consume=True) frees the blocks as it goes
     host = torch.cat([losses, gram_t.to(losses.device)]).tolist()  # the one sync
     _check_losses(host[:2])
     gram = Gram(*host[2:])

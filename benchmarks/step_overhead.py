@@ -12,6 +12,9 @@ Expected floor of each route, stated before measuring, in units of direct fine-t
 
 - weighted:   F + B                      (capture adds a few small matmuls; ONE backward of L_act + lam L_afp)
 - pcgrad:     F + 2B                     (exact: two backward passes through the shared graph, one per loss)
+- batched:    F + 2B                     (exact, ``route="batched"``: ONE backward vmapped over the two losses:
+                                          the FLOPs of two passes, each kernel launched once on twice the data;
+                                          it can only beat two passes where launch/dispatch overhead counts)
 - kstep (K):  F + (1 + 1/K) B            (approximate PCGradSchedule: two passes every K-th step, one between)
 
 A route's AFP backward can be cheaper than B when the attention read depends on only part of the network
@@ -98,6 +101,17 @@ def _clock(device: str):
     return time.perf_counter if device.startswith("cuda") else time.thread_time
 
 
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson interval of a rate k / n."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * ((p * (1 - p) / n + z * z / (4 * n * n)) ** 0.5) / d
+    return c - h, c + h
+
+
 def run_step(adapter, policy, raw, params, mode: str, lam: float, schedule=None, phases=None,
              device: str = "cpu") -> bool | None:
     """One training step of ``mode``; with ``phases`` (a dict) the phase times are added to it.
@@ -130,6 +144,8 @@ def run_step(adapter, policy, raw, params, mode: str, lam: float, schedule=None,
         if mode == "kstep":
             schedule.backward(out.action_loss, gl, params, lam=lam)
             exact = schedule.last_exact
+        elif mode == "batched":
+            afp.afp_backward(out.action_loss, gl, params, lam=lam, route="batched")
         elif mode == "pcgrad_phases":
             ps = [p for _, p in params]
             g_act = pcg.take_grads(out.action_loss, ps, retain_graph=True)
@@ -151,15 +167,17 @@ def compare_training(adapter, policy, samples: list, args: argparse.Namespace) -
     """Exact PCGrad vs PCGradSchedule(every=K) over the same N steps: final losses and projection rates."""
     initial = {k: v.detach().clone() for k, v in policy.state_dict().items()}
     results = {}
-    for name in ("exact", f"kstep{args.every}"):
+    ks = [int(k) for k in str(args.compare_every).split(",")] if args.compare_every else [args.every]
+    for name in ["exact"] + [f"kstep{k}" for k in ks]:
         policy.load_state_dict(initial)  # the same weights for both runs (the adapter's per-policy state stays)
         torch.manual_seed(0)  # the same dropout / noise draws
         pol = policy
         params = adapter.trainable_parameters(pol)
         opt = torch.optim.Adam([p for _, p in params], lr=1e-4)
-        sched = PCGradSchedule(every=1 if name == "exact" else args.every)
+        sched = PCGradSchedule(every=1 if name == "exact" else int(name[5:]))
         g = torch.Generator().manual_seed(0)
-        log = {"action_loss": [], "afp_loss": [], "projected_exact": []}
+        log = {"action_loss": [], "afp_loss": [], "projected_exact": [], "projected_exact_last_half": []}
+        t_run = time.thread_time()
         for _ in range(args.train):
             idx = torch.randint(len(samples), (args.batch_size,), generator=g).tolist()
             raw = default_collate([samples[i] for i in idx])
@@ -173,16 +191,27 @@ def compare_training(adapter, policy, samples: list, args: argparse.Namespace) -
             log["afp_loss"].append(float(gl.loss.detach()))
             if sched.last_exact:
                 log["projected_exact"].append(float(stats.projected))
+                if len(log["action_loss"]) > args.train // 2:
+                    log["projected_exact_last_half"].append(float(stats.projected))
         last = max(1, args.train // 4)
+        n_proj, n_exact = int(sum(log["projected_exact"])), len(log["projected_exact"])
         results[name] = {"action_loss_last_quarter": statistics.mean(log["action_loss"][-last:]),
+                         "action_loss_last_quarter_sd": statistics.pstdev(log["action_loss"][-last:]),
                          "afp_loss_last_quarter": statistics.mean(log["afp_loss"][-last:]),
-                         "projection_rate_on_exact_steps": statistics.mean(log["projected_exact"]),
-                         "exact_steps": len(log["projected_exact"])}
-    print(f"adapter={args.adapter}: {args.train} Adam steps (lr 1e-4, lam {args.lam}) from the same weights, same batches")
+                         "afp_loss_first": log["afp_loss"][0], "action_loss_first": log["action_loss"][0],
+                         "projection_rate_on_exact_steps": n_proj / n_exact, "exact_steps": n_exact,
+                         "projection_rate_interval95": wilson(n_proj, n_exact),
+                         "projection_rate_last_half": statistics.mean(log["projected_exact_last_half"] or [float("nan")]),
+                         "thread_cpu_s": time.thread_time() - t_run}
+    print(f"adapter={args.adapter}: {args.train} Adam steps (lr 1e-4, lam {args.lam}, batch {args.batch_size}, seed 0) "
+          "from the same weights, same batches")
     for name, r in results.items():
-        print(f"  {name:8s} action loss (mean of last quarter) {r['action_loss_last_quarter']:.5f}   AFP loss "
-              f"{r['afp_loss_last_quarter']:.6f}   projected on {r['projection_rate_on_exact_steps']:.0%} of "
-              f"{r['exact_steps']} exact steps")
+        lo, hi = r["projection_rate_interval95"]
+        print(f"  {name:8s} action loss (last quarter) {r['action_loss_last_quarter']:.5f} "
+              f"(sd {r['action_loss_last_quarter_sd']:.5f}; first {r['action_loss_first']:.5f})   AFP loss "
+              f"{r['afp_loss_last_quarter']:.6f} (first {r['afp_loss_first']:.6f})   projected on "
+              f"{r['projection_rate_on_exact_steps']:.0%} [{lo:.0%}, {hi:.0%}] of {r['exact_steps']} exact steps "
+              f"(last half {r['projection_rate_last_half']:.0%})   {r['thread_cpu_s']:.0f} s CPU", flush=True)
     if args.json:
         args.json.write_text(json.dumps(results, indent=2))
 
@@ -203,6 +232,8 @@ def main() -> None:
     ap.add_argument("--train", type=int, default=0, metavar="N",
                     help="instead of timing: N Adam steps from the same initial weights with exact PCGrad and with "
                          "the K-step option, on the same batches; prints both runs' losses and projection rates")
+    ap.add_argument("--compare-every", default="", metavar="K1,K2",
+                    help="with --train: the K values compared against exact PCGrad (default: --every)")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
                     help="print torch.profiler's top N operators of one PCGrad step")
     ap.add_argument("--threads", type=int, default=1,
@@ -225,7 +256,7 @@ def main() -> None:
     if args.train:
         return compare_training(adapter, policy, ds, args)
     params = adapter.trainable_parameters(policy)
-    modes = ["direct", "weighted", "pcgrad", "kstep"] + (["pcgrad_phases"] if args.phases else [])
+    modes = ["direct", "weighted", "pcgrad", "batched", "kstep"] + (["pcgrad_phases"] if args.phases else [])
     schedule = PCGradSchedule(every=args.every)
     times: dict[str, list[float]] = {m: [] for m in modes}
     kstep_kind: list[bool] = []
@@ -269,24 +300,25 @@ def main() -> None:
     f_dir = statistics.median(phase_times["direct"]["forward"])  # medians: robust to the shared machine's noise
     b_dir = statistics.median(phase_times["direct"]["backward"])
     direct_sum = f_dir + b_dir
-    floors = {"weighted": 1.0, "pcgrad": (f_dir + 2 * b_dir) / direct_sum,
+    floors = {"weighted": 1.0, "pcgrad": (f_dir + 2 * b_dir) / direct_sum, "batched": (f_dir + 2 * b_dir) / direct_sum,
               "kstep": (f_dir + (1 + 1 / args.every) * b_dir) / direct_sum}
-    ratios = {m: med[m] / med["direct"] for m in ("weighted", "pcgrad", "kstep")}
+    ratios = {m: med[m] / med["direct"] for m in ("weighted", "pcgrad", "batched", "kstep")}
     res = {
         "adapter": args.adapter, "device": args.device, "batch_size": args.batch_size, "size": args.size,
         "steps": args.steps, "threads": torch.get_num_threads(), "every": args.every,
         "median_step_s": med, "direct_forward_s": f_dir, "direct_backward_s": b_dir,
         "ratio": ratios, "floor_ratio": floors,
         "ratio_weighted": ratios["weighted"], "ratio_pcgrad": ratios["pcgrad"],
-        "peak_mem_bytes": {m: max(mem[m]) for m in modes},
+        "peak_mem_bytes": {m: max(mem[m]) for m in modes}, "loadavg_1min": os.getloadavg()[0],
     }
     print(f"direct phases: forward {f_dir * 1000:.1f} ms, backward {b_dir * 1000:.1f} ms")
     for m in modes:
         if m in med:
             print(f"  {m:13s} median {med[m] * 1000:8.1f} ms   peak mem +{max(mem[m]) / 2**20:7.1f} MiB")
     target = 1.7 if args.adapter == "act" else 1.4
-    for m in ("weighted", "pcgrad", "kstep"):
-        extra = f"  (target <= {target})" if m == "pcgrad" else ""
+    print(f"load average at the end: {os.getloadavg()[0]:.1f}")
+    for m in ("weighted", "pcgrad", "batched", "kstep"):
+        extra = f"  (target <= {target})" if m in ("pcgrad", "batched") else ""
         print(f"ratio {m:8s}/direct = {ratios[m]:.3f}   floor {floors[m]:.3f}{extra}")
     if args.phases:
         ph = {k: statistics.median(v) for k, v in phase_times["pcgrad_phases"].items()}

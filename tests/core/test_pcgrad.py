@@ -425,3 +425,17 @@ def test_batched_route_falls_back_to_two_passes_with_a_warning():
     assert torch.equal(a.grad, want[0])
     with pytest.raises(ValueError, match="route"):
         afp_backward(*build(), [a, b], lam=0.7, route="vmap")  # type: ignore[arg-type]
+
+
+def test_gramian_of_stacked_blocks_equals_gramian():
+    """The batched route's [2, n] @ [n, 2] Gramian (large, small, bf16, float64 and expanded blocks)."""
+    from afp.pcgrad import _SMALL_BLOCK, gramian, gramian_stacked
+
+    g = torch.Generator().manual_seed(4)
+    blocks = [torch.randn(2, *s, generator=g).to(dt) for s, dt in
+              [((7,), torch.float32), ((_SMALL_BLOCK + 5,), torch.float32), ((3, 4), torch.bfloat16),
+               ((6,), torch.float64)]]
+    blocks.append(torch.randn(2, 1, generator=g).expand(2, 9))  # stride-0 rows, as autograd returns for sums
+    got = gramian_stacked(blocks + [None])
+    ref = gramian([b[0] for b in blocks] + [None], [b[1] for b in blocks] + [None])
+    assert got.dtype == torch.float64 and torch.allclose(got, ref, rtol=1e-5, atol=1e-4)
