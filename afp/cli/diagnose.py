@@ -35,11 +35,12 @@ def diagnose_cmd(
     seed: Annotated[int, seed_option("Seed of the frame sample.")] = 0,
     batch_size: Annotated[int, typer.Option(help="Batch size.")] = 8,
 ) -> None:
-    """Where does each policy look? Soft-IoU and EMD (mean, 95% CI) per setting, plus overlay PNGs."""
+    """Where does each policy look, and how well does it act open-loop? Soft-IoU, EMD, attention on the cue
+    and distractors, open-loop action error (mean, 95% interval over episodes) per setting, plus overlays."""
     from rich.console import Console
     from rich.table import Table
 
-    from afp.diagnose.run import diagnose, format_table
+    from afp.diagnose.run import TABLE_COLUMNS, diagnose, format_table
     from afp.diagnose.sim_source import is_sim_spec, materialise, parse_sim_spec
 
     console = Console(soft_wrap=True)
@@ -51,12 +52,13 @@ def diagnose_cmd(
             datasets[label] = materialise(parse_sim_spec(label, value), out / "sim_data")
     report = diagnose(adapter, policies, datasets, out, masks=masks, frames=frames, seed=seed,
                       batch_size=batch_size, log=lambda m: console.print(m))
-    table = Table(title=f"grounding diagnosis ({adapter})")
-    for col in ("policy", "setting", "Soft-IoU [95% CI]", "EMD [95% CI]", "frames"):
-        table.add_column(col)
-    for row in format_table(report):
-        table.add_row(*row)
-    console.print(table)
+    for which, title in (("grounding", "grounding"), ("behaviour", "behaviour (open-loop)")):
+        table = Table(title=f"{title} diagnosis ({adapter}), mean [95% interval over episodes]")
+        for col in TABLE_COLUMNS[which]:
+            table.add_column(col)
+        for row in format_table(report, which):
+            table.add_row(*row)
+        console.print(table)
     console.print(f"report: {out / 'report.json'}   overlays: {out / 'overlays.png'}")
 
 

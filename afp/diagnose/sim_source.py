@@ -36,8 +36,11 @@ def parse_sim_spec(label: str, value: str) -> SimSource:
     parts = value[len(SIM_PREFIX):].split(":")
     if not parts[0]:
         raise DiagnoseError(f"--dataset {label}={value}: name a task, e.g. {label}=sim:lift_cue (see `afp sim tasks`)")
-    if label not in ("id", "ood"):
-        raise DiagnoseError(f"--dataset {label}={value}: a sim source needs the label id or ood (the scene setting), got {label!r}")
+    from afp.sim.scene import ALL_SETTINGS
+
+    if label not in ALL_SETTINGS:
+        raise DiagnoseError(f"--dataset {label}={value}: a sim source needs a scene setting as its label "
+                            f"({', '.join(ALL_SETTINGS)}), got {label!r}")
     if len(parts) > 4:
         raise DiagnoseError(f"--dataset {label}={value}: expected sim:TASK[:EPISODES[:SIZE[:SEED]]]")
     try:
@@ -57,10 +60,11 @@ def materialise(source: SimSource, root: Path, cameras: tuple[str, ...] = ("agen
     out = root / source.setting
     stamp = root / f"{source.setting}.source.json"
     want = {"task": get_task(source.task).name, "setting": source.setting, "episodes": source.episodes,
-            "size": source.size, "seed": source.seed, "cameras": list(cameras)}
+            "size": source.size, "seed": source.seed, "cameras": list(cameras), "parts": "all"}
     if stamp.exists() and out.exists() and json.loads(stamp.read_text()) == want:
         return str(out)
     stamp.unlink(missing_ok=True)
-    collect(CollectConfig(want["task"], source.episodes, source.setting, cameras, source.size, source.seed), out, overwrite=True)
+    collect(CollectConfig(want["task"], source.episodes, source.setting, cameras, source.size, source.seed, parts=("all",)),
+            out, overwrite=True)
     stamp.write_text(json.dumps(want, indent=2))
     return str(out)

@@ -1,10 +1,10 @@
-"""Means with 95% intervals, and the Wilson interval for success rates."""
+"""Means with 95% intervals, the Wilson interval for success rates, and episode/seed-level resampling."""
 
 from __future__ import annotations
 
 import math
 from statistics import NormalDist
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -51,3 +51,97 @@ def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float,
     lo = 0.0 if successes == 0 else max(0.0, centre - half)  # exact ends: rounding would leave 0.9999...
     hi = 1.0 if successes == n else min(1.0, centre + half)
     return lo, hi
+
+
+# -- episode-level statistics ------------------------------------------------------------------------
+# Frames of one episode are not independent (same layout, neighbouring states): every interval below
+# resamples whole episodes (or scene seeds), never frames.
+N_BOOT = 2000
+
+
+def episode_means(values: Sequence[float], episodes: Sequence[Any]) -> dict[Any, float]:
+    """Mean of the finite values of each episode (episodes with none are left out)."""
+    sums: dict[Any, list[float]] = {}
+    for v, e in zip(values, episodes):
+        if math.isfinite(float(v)):
+            sums.setdefault(e, []).append(float(v))
+    return {e: float(np.mean(vs)) for e, vs in sums.items()}
+
+
+def _percentile(boot: np.ndarray, level: float) -> tuple[float, float]:
+    a = (1 - level) / 2
+    return float(np.quantile(boot, a)), float(np.quantile(boot, 1 - a))
+
+
+def episode_bootstrap(values: Sequence[float], episodes: Sequence[Any], *, level: float = 0.95, n_boot: int = N_BOOT,
+                      seed: int = 0) -> dict[str, Any]:
+    """Mean over episodes of each episode's mean, with a percentile-bootstrap interval resampling episodes.
+
+    Keys as :func:`mean_ci` (``mean, lo, hi, n`` frames, ``n_excluded``) plus ``episodes``. With one
+    episode the interval has zero width: there is nothing to resample, say so by reading ``episodes``.
+    """
+    if len(values) != len(episodes):
+        raise ValueError(f"{len(values)} values but {len(episodes)} episode labels")
+    arr = np.asarray(values, dtype=np.float64)
+    n = int(np.isfinite(arr).sum())
+    per = episode_means(values, episodes)
+    out: dict[str, Any] = {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": n,
+                           "n_excluded": int(arr.size - n), "episodes": len(per), "method": "episode bootstrap"}
+    if not per:
+        return out
+    m = np.asarray(list(per.values()))
+    out["mean"] = float(m.mean())
+    if m.size == 1:
+        out["lo"] = out["hi"] = out["mean"]
+        return out
+    rng = np.random.default_rng(seed)
+    boot = m[rng.integers(0, m.size, size=(n_boot, m.size))].mean(axis=1)
+    out["lo"], out["hi"] = _percentile(boot, level)
+    return out
+
+
+def paired_bootstrap(a: dict[Any, float], b: dict[Any, float], *, level: float = 0.95, n_boot: int = N_BOOT,
+                     seed: int = 0) -> dict[str, Any]:
+    """``b - a`` over the keys both share (episodes or scene seeds), mean and a paired bootstrap interval.
+
+    Pairing removes what the two share (the same layout in ID and OOD, the same scene seed for two
+    policies), so the interval is that of the difference, narrower than two separate ones would suggest.
+    """
+    keys = sorted(set(a) & set(b), key=str)
+    out: dict[str, Any] = {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "pairs": len(keys),
+                           "method": "paired bootstrap over shared episodes/seeds"}
+    if not keys:
+        return out
+    d = np.asarray([float(b[k]) - float(a[k]) for k in keys])
+    out["mean"] = float(d.mean())
+    if d.size == 1:
+        out["lo"] = out["hi"] = out["mean"]
+        return out
+    rng = np.random.default_rng(seed)
+    boot = d[rng.integers(0, d.size, size=(n_boot, d.size))].mean(axis=1)
+    out["lo"], out["hi"] = _percentile(boot, level)
+    return out
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value: a binomial test of the discordant pairs against 1/2."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    k = min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
+    return float(min(1.0, 2 * tail))
+
+
+def paired_success(a: dict[Any, bool], b: dict[Any, bool], *, level: float = 0.95, n_boot: int = N_BOOT,
+                   seed: int = 0) -> dict[str, Any]:
+    """Success of ``b`` minus ``a`` on the scene seeds both were rolled out on: the difference in rates
+    with a paired bootstrap interval, the discordant counts and the exact McNemar p-value."""
+    keys = sorted(set(a) & set(b), key=str)
+    only_a = sum(1 for k in keys if a[k] and not b[k])
+    only_b = sum(1 for k in keys if b[k] and not a[k])
+    diff = paired_bootstrap({k: float(a[k]) for k in keys}, {k: float(b[k]) for k in keys}, level=level,
+                            n_boot=n_boot, seed=seed)
+    return {"diff": diff["mean"], "lo": diff["lo"], "hi": diff["hi"], "pairs": len(keys), "only_a": only_a,
+            "only_b": only_b, "both": sum(1 for k in keys if a[k] and b[k]), "mcnemar_p": mcnemar_exact(only_a, only_b),
+            "method": "paired bootstrap over shared scene seeds; exact McNemar on discordant pairs"}

@@ -31,7 +31,7 @@ from afp.errors import UserError
 from afp.sim.scene import check_setting
 from afp.sim.tasks import CONTROL_FREQ, TaskSpec, get_task
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2  # 2: part masks (objects, robot, cue, distractors) beside the relevance mask
 
 
 class CollectError(UserError, RuntimeError):
@@ -47,12 +47,14 @@ class CollectConfig:
     size: int
     seed: int = 0
     max_attempts: int | None = None  # default: 3 x episodes + 10
+    parts: tuple[str, ...] = ()  # mask parts to store too (afp.sim.tasks.part_prefixes names; "all": every one)
 
     def attempts(self) -> int:
         return self.max_attempts if self.max_attempts is not None else 3 * self.episodes + 10
 
     def cache_key(self) -> dict:
-        return {"version": CACHE_VERSION, "task": self.task, "setting": self.setting, "cameras": list(self.cameras), "size": self.size}
+        return {"version": CACHE_VERSION, "task": self.task, "setting": self.setting, "cameras": list(self.cameras), "size": self.size,
+                "parts": list(self.parts)}
 
 
 @dataclass
@@ -111,15 +113,31 @@ def attempt_seed(cache: str, config: CollectConfig, seed: int) -> tuple[int, boo
     if not rec.success:
         fail_path.write_text(json.dumps({"seed": seed, "steps": len(rec.actions), "last_phase": rec.phases[-1] if rec.phases else None}))
         return seed, False, False
-    rgb, masks = replay_frames(env, rec, config.cameras, config.size, masks=True)
+    parts: dict = {}
+    rgb, masks = replay_frames(env, rec, config.cameras, config.size, masks=True, parts=_wanted_parts(task, config.parts),
+                               part_masks=parts)
     arrays = {"robot_states": rec.robot_states, "actions": rec.actions}
     for c in config.cameras:
         arrays[f"rgb__{c}"] = rgb[c]
         arrays[f"mask__{c}"] = masks[c].astype(np.float16)
+        for k, per in parts.items():
+            arrays[f"part__{k}__{c}"] = per[c].astype(np.float16)
     tmp = ok_path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **arrays)
     tmp.replace(ok_path)
     return seed, True, False
+
+
+def _wanted_parts(task: TaskSpec, names: Sequence[str]) -> dict[str, tuple[str, ...]]:
+    from afp.sim.tasks import part_prefixes
+
+    known = part_prefixes(task)
+    if "all" in names:
+        return known
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise CollectError(f"unknown mask part(s) {unknown} for task {task.name}; known: {sorted(known)} or 'all'")
+    return {n: known[n] for n in names}
 
 
 def _attempt_star(args) -> tuple[int, bool, bool]:
@@ -178,7 +196,9 @@ def collect(
     unknown = [c for c in config.cameras if c not in _known_cameras(task)]
     if unknown:
         raise CollectError(f"unknown camera(s) {unknown} for task {task.name}; known: {list(_known_cameras(task))}")
-    config = CollectConfig(task.name, config.episodes, setting, tuple(config.cameras), config.size, config.seed, config.max_attempts)
+    _wanted_parts(task, config.parts)  # unknown part names fail before simulating
+    config = CollectConfig(task.name, config.episodes, setting, tuple(config.cameras), config.size, config.seed, config.max_attempts,
+                           tuple(config.parts))
     out = Path(out)
     if out.exists():
         if not overwrite:
@@ -239,6 +259,7 @@ def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: li
     )  # fmt: skip
     frames = 0
     masks_per_episode: list[dict[str, np.ndarray]] = []
+    parts_per_episode: list[dict[str, dict[str, np.ndarray]]] = []
     try:
         for seed in seeds:
             data = np.load(_cache_paths(cache, seed)[0])
@@ -251,6 +272,11 @@ def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: li
                 ds.add_frame(frame)
             ds.save_episode()
             masks_per_episode.append({c: data[f"mask__{c}"] for c in config.cameras})
+            parts_per_episode.append({k.split("__")[1]: {} for k in data.files if k.startswith("part__")})
+            for k in data.files:
+                if k.startswith("part__"):
+                    _, part, cam = k.split("__", 2)
+                    parts_per_episode[-1][part][cam] = data[k]
             frames += n
     finally:
         ds.finalize()
@@ -266,4 +292,22 @@ def _write_dataset(task: TaskSpec, config: CollectConfig, cache: Path, seeds: li
         source="afp sim ground truth", task=task.name, setting=config.setting, episode_seeds=seeds,
         relevant=list(task.mask_prefixes), soft_edges="gaussian blur, sigma = size/128 px",
     )  # fmt: skip
+    _write_part_stores(task, config, out, seeds, parts_per_episode)
     return frames
+
+
+def _write_part_stores(task: TaskSpec, config: CollectConfig, out: Path, seeds: list[int],
+                       parts_per_episode: list[dict[str, dict[str, np.ndarray]]]) -> None:
+    """One mask store per part under ``<out>/afp_mask_parts/<part>`` (what the behavioural measures read)."""
+    import torch
+
+    from afp.mask_store import MaskStore
+    from afp.sim.tasks import PARTS_DIRNAME, part_prefixes
+
+    prefixes = part_prefixes(task)
+    for part in sorted({p for per in parts_per_episode for p in per}):
+        store = MaskStore(out / PARTS_DIRNAME / part, create=True)
+        for ep, per in enumerate(parts_per_episode):
+            store.write_episode(ep, {c: torch.from_numpy(m.astype(np.float32)) for c, m in per[part].items()})
+        store.set_meta(source="afp sim ground truth", part=part, prefixes=list(prefixes.get(part, ())), task=task.name,
+                       setting=config.setting, episode_seeds=seeds)

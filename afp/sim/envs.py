@@ -23,6 +23,7 @@ from afp.sim.scene import (
     build_distractor,
     check_setting,
     footprint_radius,
+    has_distractors,
     plan_distractors,
     reseed_samplers,
     sample_distractor_poses,
@@ -54,7 +55,7 @@ class AfpSceneMixin:
         setting = check_setting(setting)
         self._afp_seed = int(seed)
         self._afp_setting = setting
-        if setting == "ood":
+        if has_distractors(setting):
             self._afp_plan = plan_distractors(seed, exclude=self.afp_exclude_distractors, textures=texture_library())
         else:
             self._afp_plan = DistractorPlan()

@@ -90,8 +90,12 @@ def run_expert(env, task: TaskSpec, seed: int, setting: str, *, extra_steps: int
     )  # fmt: skip
 
 
-def replay_frames(env, record: EpisodeRecord, cameras: Sequence[str], size: int, *, masks: bool = True):
-    """Render ``{camera: uint8 [T, H, W, 3]}`` and (if ``masks``) ``{camera: float32 [T, H, W]}`` soft masks."""
+def replay_frames(env, record: EpisodeRecord, cameras: Sequence[str], size: int, *, masks: bool = True,
+                  parts: dict[str, Sequence[str]] | None = None, part_masks: dict | None = None):
+    """Render ``{camera: uint8 [T, H, W, 3]}`` and (if ``masks``) ``{camera: float32 [T, H, W]}`` soft masks.
+
+    With ``parts`` (name -> body prefixes) and ``masks``, ``part_masks`` is filled with
+    ``{part: {camera: float32 [T, H, W]}}``: one soft mask per part from the same segmentation render."""
     from afp.sim.masks import geom_relevance_lut, soft_mask
     from afp.sim.render import SceneRenderer
     from afp.sim.tasks import get_task
@@ -100,9 +104,12 @@ def replay_frames(env, record: EpisodeRecord, cameras: Sequence[str], size: int,
     model = env.sim.model._model
     renderer = SceneRenderer(model, size, size)
     lut = geom_relevance_lut(model, task.mask_prefixes)
+    part_luts = {k: geom_relevance_lut(model, v) for k, v in (parts or {}).items()} if masks else {}
     T = len(record.sim_states)
     rgb = {c: np.empty((T, size, size, 3), np.uint8) for c in cameras}
     out_masks = {c: np.empty((T, size, size), np.float32) for c in cameras} if masks else {}
+    if part_masks is not None:
+        part_masks.update({k: {c: np.empty((T, size, size), np.float32) for c in cameras} for k in part_luts})
     try:
         for t, s in enumerate(record.sim_states):
             env.sim.set_state_from_flattened(s)
@@ -112,6 +119,9 @@ def replay_frames(env, record: EpisodeRecord, cameras: Sequence[str], size: int,
                 rgb[c][t] = f.rgb
                 if masks:
                     out_masks[c][t] = soft_mask(f.geom, lut)
+                    if part_masks is not None:
+                        for k, plut in part_luts.items():
+                            part_masks[k][c][t] = soft_mask(f.geom, plut)
     finally:
         renderer.close()
     return rgb, out_masks

@@ -35,17 +35,31 @@ DISTRACTOR_CLASSES: tuple[str, ...] = (
 )
 
 SETTINGS = ("id", "ood")
+# OOD split into its two parts (for tasks with a shortcut cue, e.g. lift_cue): the cue moved but no
+# distractors, and distractors with the cue at its ID place. For tasks without a cue ``ood_cue`` is ID.
+OOD_SPLITS = ("ood_cue", "ood_distractors")
+ALL_SETTINGS = SETTINGS + OOD_SPLITS
 
 
 class UnknownSettingError(UserError, ValueError):
-    """A scene setting other than ``id`` or ``ood``."""
+    """A scene setting other than ``id``, ``ood``, ``ood_cue`` or ``ood_distractors``."""
 
 
 def check_setting(setting: str) -> str:
     s = str(setting).lower()
-    if s not in SETTINGS:
-        raise UnknownSettingError(f"setting must be one of {SETTINGS}, got {setting!r}")
+    if s not in ALL_SETTINGS:
+        raise UnknownSettingError(f"setting must be one of {ALL_SETTINGS}, got {setting!r}")
     return s
+
+
+def has_distractors(setting: str) -> bool:
+    """Whether scenes of this setting get the seed's OOD distractors."""
+    return check_setting(setting) in ("ood", "ood_distractors")
+
+
+def moves_cue(setting: str) -> bool:
+    """Whether a task's shortcut cue leaves its ID place in this setting."""
+    return check_setting(setting) in ("ood", "ood_cue")
 
 
 @dataclass(frozen=True)

@@ -60,12 +60,14 @@ def lift_cue_class() -> type:
 
 
 def cue_position(setting: str, seed: int, cube_xy: np.ndarray, table_xy: np.ndarray) -> np.ndarray:
-    """ID: the fixed offset from the cube. OOD: a seeded spot away from both the cube and that offset."""
+    """ID (and ood_distractors): the fixed offset from the cube. OOD (and ood_cue): a seeded spot away
+    from both the cube and that offset."""
+    from afp.sim.scene import moves_cue, scene_rng
+
     cube_xy = np.asarray(cube_xy, float)
     at_offset = cube_xy + np.asarray(CUE_OFFSET)
-    if setting == "id":
+    if not moves_cue(setting):
         return at_offset
-    from afp.sim.scene import scene_rng
 
     rng = scene_rng(seed, CUE_STREAM)
     for _ in range(1000):

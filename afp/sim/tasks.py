@@ -281,6 +281,31 @@ def _register_task_modules() -> None:
 _register_task_modules()
 
 
+# -- mask parts: what the behavioural measures score attention on ---------------------------------
+PARTS_DIRNAME = "afp_mask_parts"
+"""Folder inside a collected dataset with one mask store per part (``<dataset>/afp_mask_parts/<part>``)."""
+
+SHORTCUT_CUES: dict[str, tuple[str, ...]] = {"lift_cue": ("cue_",)}
+"""Body-name prefixes of each task's designed shortcut cue (not relevant; the mask leaves it out)."""
+
+
+def part_prefixes(task: TaskSpec) -> dict[str, tuple[str, ...]]:
+    """Body-name prefixes of each mask part of ``task``: its objects (no robot), the robot, its shortcut
+    cue (when it has one) and the OOD distractors. A part with no prefixes is left out."""
+    from afp.sim.masks import ROBOT_PREFIXES
+    from afp.sim.scene import DISTRACTOR_PREFIX
+
+    parts = {"objects": task.relevant_prefixes, "robot": ROBOT_PREFIXES, "cue": SHORTCUT_CUES.get(task.name, ()),
+             "distractors": (DISTRACTOR_PREFIX,)}
+    return {k: tuple(v) for k, v in parts.items() if v}
+
+
+def ood_splits(task: TaskSpec) -> tuple[str, ...]:
+    """The OOD settings that differ for this task: ``ood`` always; ``ood_cue`` and ``ood_distractors``
+    only where the task has a shortcut cue (elsewhere ``ood_cue`` would be ID and ``ood_distractors`` OOD)."""
+    return ("ood", "ood_cue", "ood_distractors") if task.name in SHORTCUT_CUES else ("ood",)
+
+
 class UnknownTaskError(UserError, KeyError):
     """No task of that name; the message lists the known ones."""
 

@@ -10,7 +10,14 @@ from typer.testing import CliRunner
 
 from afp.cli.main import app
 from afp.config import load_config
-from afp.diagnose.stats import mean_ci, wilson_interval
+from afp.diagnose.stats import (
+    episode_bootstrap,
+    mcnemar_exact,
+    mean_ci,
+    paired_bootstrap,
+    paired_success,
+    wilson_interval,
+)
 from afp.trainer import finetune
 
 
@@ -27,6 +34,39 @@ def test_mean_ci_and_wilson():
         wilson_interval(21, 20)
 
 
+def test_episode_bootstrap_resamples_episodes_not_frames():
+    # two episodes, one with many frames: the mean weighs episodes equally, the interval spans episode means
+    vals = [0.0] * 50 + [1.0, 1.0]
+    eps = [0] * 50 + [1, 1]
+    r = episode_bootstrap(vals, eps)
+    assert r["mean"] == pytest.approx(0.5) and r["episodes"] == 2 and r["n"] == 52
+    assert r["lo"] == pytest.approx(0.0) and r["hi"] == pytest.approx(1.0)
+    # frames within an episode vary, episodes agree: a narrow interval (a frame-level t-interval would be wide)
+    vals = [0.0, 1.0] * 10
+    eps = sum([[e, e] for e in range(10)], [])
+    r = episode_bootstrap(vals, eps)
+    assert r["lo"] == r["hi"] == pytest.approx(0.5)
+    one = episode_bootstrap([0.2, 0.4, float("nan")], [3, 3, 3])
+    assert one["lo"] == one["hi"] == pytest.approx(0.3) and one["n_excluded"] == 1
+    assert math.isnan(episode_bootstrap([], [])["mean"])
+    with pytest.raises(ValueError):
+        episode_bootstrap([1.0], [])
+
+
+def test_paired_bootstrap_and_mcnemar():
+    a = {k: float(k) for k in range(8)}
+    b = {k: float(k) + 0.5 for k in range(8)}
+    d = paired_bootstrap(a, b)
+    assert d["pairs"] == 8 and d["mean"] == pytest.approx(0.5) and d["lo"] == pytest.approx(0.5) == d["hi"]
+    assert paired_bootstrap(a, {99: 1.0})["pairs"] == 0
+    assert mcnemar_exact(0, 0) == 1.0
+    assert mcnemar_exact(0, 6) == pytest.approx(2 / 64)  # 6 discordant pairs, all one way
+    assert mcnemar_exact(3, 3) == 1.0
+    s = paired_success({i: False for i in range(10)}, {i: i < 6 for i in range(10)})
+    assert s["diff"] == pytest.approx(0.6) and s["only_b"] == 6 and s["only_a"] == 0 and s["lo"] > 0
+    assert s["mcnemar_p"] == pytest.approx(2 / 64)
+
+
 def test_diagnose_cli_writes_report_and_overlays(toy_dataset, tmp_path):
     cfg = load_config(options={"adapter": "act", "dataset": str(toy_dataset), "output_dir": str(tmp_path / "run"),
                                "steps": 2, "batch_size": 2},
@@ -41,10 +81,17 @@ def test_diagnose_cli_writes_report_and_overlays(toy_dataset, tmp_path):
     report = json.loads((out / "report.json").read_text())
     for p in ("a", "b"):
         for s in ("id", "ood"):
-            si = report["results"][p][s]["soft_iou"]
-            assert si["n"] == 6 and 0 <= si["lo"] <= si["mean"] <= si["hi"] <= 1
-            assert report["results"][p][s]["emd"]["mean"] >= 0
+            res = report["results"][p][s]
+            si = res["soft_iou"]
+            assert si["n"] == 6 and 0 <= si["lo"] <= si["mean"] <= si["hi"] <= 1 and si["episodes"] == res["episodes"] >= 1
+            assert res["emd"]["mean"] >= 0
+            ae = res["action_error"]
+            assert ae["mean"] > 0 and ae["lo"] <= ae["mean"] <= ae["hi"] and set(ae["per_episode"]) <= {"0", "1", "2", "3"}
+            assert "cue_share" not in res and res["parts"] == []  # the toy dataset has no part masks
+    # the same data under both labels: every OOD-minus-ID gap is exactly zero
+    gap = report["gaps"]["a"]["ood"]["action_error"]
+    assert gap["mean"] == 0 and gap["lo"] == 0 == gap["hi"] and gap["pairs"] == report["results"]["a"]["id"]["episodes"]
     # same policy, same frames: identical numbers
     assert report["results"]["a"]["id"] == report["results"]["b"]["ood"]
     assert (out / "overlays.png").stat().st_size > 20_000
-    assert "Soft-IoU" in r.output
+    assert "Soft-IoU" in r.output and "action error" in r.output
