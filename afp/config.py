@@ -47,6 +47,8 @@ class AFPConfig(_Strict):
     per_layer: bool = Field(False, description="loss per layer then averaged, instead of on the layer mean")
     eps: float = Field(0.01, ge=0, description="samples whose pooled mask sums below eps are left out")
     detach_normaliser: bool = False
+    exclude_tokens: list[int] = Field(default_factory=list, description=(
+        "image-token indices left out of attention and target before normalising (attention sinks; afp study sink_aware)"))
     monitor: bool = Field(False, description="mode=off: still measure L_AFP each step (no gradient), for comparisons")
 
     @field_validator("mode", mode="before")

@@ -612,6 +612,12 @@ def _grounding_loss(cfg: FinetuneConfig, out: Any, masks: dict[str, torch.Tensor
     att = out.layer_attention if cfg.afp.per_layer and out.layer_attention is not None else out.attention
     if not cfg.afp.active:
         att = att.detach()
+    if cfg.afp.exclude_tokens:  # sink-aware target: those tokens leave both distributions before normalising
+        if max(cfg.afp.exclude_tokens) >= w.shape[-1] or min(cfg.afp.exclude_tokens) < 0:
+            raise TrainingError(f"afp.exclude_tokens {cfg.afp.exclude_tokens} must be in 0..{w.shape[-1] - 1} (the policy's image tokens)")
+        keep = torch.ones(w.shape[-1], dtype=w.dtype, device=w.device)
+        keep[torch.as_tensor(cfg.afp.exclude_tokens, device=w.device)] = 0
+        att, w = att * keep.to(att.dtype), w * keep
     return afp_loss(att, w, reduction=cfg.afp.reduction, per_layer=cfg.afp.per_layer, eps=cfg.afp.eps,
                     detach_normaliser=cfg.afp.detach_normaliser)
 

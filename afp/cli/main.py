@@ -27,6 +27,7 @@ SUBCOMMANDS: list[tuple[str, str]] = [
     ("annotate", "annotate"),
     ("diagnose", "diagnose"),
     ("demo", "demo"),
+    ("study", "study"),
 ]
 
 

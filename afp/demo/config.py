@@ -31,8 +31,10 @@ class DataPlan(_Strict):
     train_seed: int = 0
     masker_episodes: int = Field(8, ge=2, description="ID episodes whose ground-truth masks stand in for human labels")
     masker_seed: int = 5000
-    diag_episodes: int = Field(4, ge=1, description="held-out episodes per setting (ID, OOD) for the grounding diagnosis")
+    diag_episodes: int = Field(6, ge=1, description="held-out episodes per setting for the diagnosis (intervals resample these)")
     diag_seed: int = 2000
+    diag_settings: list[str] | None = Field(
+        None, description="held-out settings diagnosed (None: id, ood and, where the task has a shortcut cue, ood_cue and ood_distractors)")
     workers: int = Field(2, ge=1, description="parallel simulation processes while collecting")
 
 
@@ -64,7 +66,8 @@ class EvalPlan(_Strict):
     episodes: int = Field(10, ge=1, description="closed-loop rollouts per policy and setting")
     seed: int = Field(1000, description="episode i uses scene seed seed + i, the same for both policies")
     horizon: int | None = Field(None, ge=1, description="steps per rollout (None: the task's)")
-    diag_frames: int = Field(64, ge=1, description="frames scored per setting by the grounding diagnosis")
+    diag_frames: int = Field(96, ge=1, description="frames scored per setting by the diagnosis (spread over its episodes)")
+    settings: list[str] = Field(default_factory=lambda: ["id", "ood"], description="settings the closed-loop rollouts run in")
 
 
 class DemoConfig(_Strict):
@@ -77,9 +80,27 @@ class DemoConfig(_Strict):
 
     @model_validator(mode="after")
     def _check(self) -> "DemoConfig":
+        from afp.sim.scene import ALL_SETTINGS
+
         if not self.data.cameras:
             raise ValueError("data.cameras is empty")
+        for name, vals in (("data.diag_settings", self.data.diag_settings or []), ("eval.settings", self.eval.settings)):
+            bad = [v for v in vals if v not in ALL_SETTINGS]
+            if bad:
+                raise ValueError(f"{name}: unknown setting(s) {bad}; known: {list(ALL_SETTINGS)}")
+        if self.data.diag_settings is not None and "id" not in self.data.diag_settings:
+            raise ValueError("data.diag_settings must include 'id' (the gaps are measured against it)")
+        if not self.eval.settings:
+            raise ValueError("eval.settings is empty")
         return self
+
+    def diagnosis_settings(self) -> list[str]:
+        """The held-out settings collected and diagnosed."""
+        if self.data.diag_settings is not None:
+            return list(dict.fromkeys(self.data.diag_settings))
+        from afp.sim.tasks import get_task, ood_splits
+
+        return ["id", *ood_splits(get_task(self.data.task))]
 
     def fingerprint(self) -> str:
         """Hash of everything that changes results (a resumed demo must be the same demo)."""
@@ -89,7 +110,7 @@ class DemoConfig(_Strict):
 
 QUICK: dict[str, Any] = {
     "preset": "quick",
-    "data": {"size": 64, "train_episodes": 3, "masker_episodes": 2, "diag_episodes": 1, "workers": 1},
+    "data": {"size": 64, "train_episodes": 3, "masker_episodes": 2, "diag_episodes": 2, "workers": 1},
     "masker": {"max_steps": 4, "batch_size": 2},
     "policy": {"steps": 12, "batch_size": 4, "log_every": 4},
     "eval": {"episodes": 1, "horizon": 30, "diag_frames": 8},

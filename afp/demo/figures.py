@@ -79,3 +79,43 @@ def rollout_strips(eval_result: dict[str, Any], k: int) -> list[tuple[str, Path]
     out = Path(eval_result["out"])
     return [(f"seed {r['seed']}: {'success' if r['success'] else 'fail'} ({r['steps']} steps)", out / r["strip"])
             for r in chosen[:k]]
+
+
+def measures_figure(results: dict[str, dict[str, dict[str, Any]]], png: Path) -> Path | None:
+    """Action error and cue share per held-out setting, one bar per policy with its 95% interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("action_error", "open-loop action error (lower is better)"), ("cue_share", "attention share on the cue"),
+              ("object_soft_iou", "object-only Soft-IoU")]
+    panels = [(m, t) for m, t in panels if any(m in r for per in results.values() for r in per.values())]
+    if not panels:
+        return None
+    policies = list(results)
+    settings = list(next(iter(results.values())))
+    colours = {"direct": "#888888", "afp": "#d0471b"}
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2), squeeze=False)
+    width = 0.8 / max(1, len(policies))
+    for ax, (m, title) in zip(axes[0], panels):
+        for k, p in enumerate(policies):
+            xs, ys, lo, hi = [], [], [], []
+            for i, s in enumerate(settings):
+                r = results[p].get(s, {}).get(m)
+                if r is None or r["mean"] != r["mean"]:
+                    continue
+                xs.append(i + (k - (len(policies) - 1) / 2) * width)
+                ys.append(r["mean"])
+                lo.append(r["mean"] - r["lo"])
+                hi.append(r["hi"] - r["mean"])
+            ax.bar(xs, ys, width=width, yerr=[lo, hi], capsize=3, label=p, color=colours.get(p))
+        ax.set_xticks(range(len(settings)))
+        ax.set_xticklabels(settings, fontsize=8)
+        ax.set_title(title, fontsize=9)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png

@@ -26,7 +26,7 @@ from typing import Any, Callable
 import numpy as np
 
 from afp.constants import MASK_STORE_DIRNAME
-from afp.demo.config import DemoConfig
+from afp.demo.config import DataPlan, DemoConfig
 from afp.demo.stages import StageRunner
 
 POLICIES = ("direct", "afp")
@@ -36,27 +36,28 @@ SETTINGS = ("id", "ood")
 class DemoPaths:
     """Where each stage writes (all under one folder, so a report and its evidence travel together)."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, diag_settings: tuple[str, ...] = SETTINGS, eval_settings: tuple[str, ...] = SETTINGS) -> None:
         self.out = out
         self.data = out / "data"
         self.masker_set = self.data / "masker_labelled"
         self.train_set = self.data / "train_id"
-        self.diag = {s: self.data / f"heldout_{s}" for s in SETTINGS}
+        self.diag = {s: self.data / f"heldout_{s}" for s in diag_settings}
         self.masker_run = out / "masker"
         self.predicted_masks = out / "masks_predicted"
         self.runs = {p: out / "finetune" / p for p in POLICIES}
         self.diagnose = out / "diagnose"
-        self.evals = {(p, s): out / "eval" / f"{p}_{s}" for p in POLICIES for s in SETTINGS}
+        self.evals = {(p, s): out / "eval" / f"{p}_{s}" for p in POLICIES for s in eval_settings}
         self.figures = out / "figures"
 
 
-def _collect_stage(cfg: DemoConfig, out: Path, episodes: int, seed: int, setting: str) -> dict[str, Any]:
+def collect_stage(d: DataPlan, out: Path, episodes: int, seed: int, setting: str,
+                  parts: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Collect scripted episodes of ``d.task`` into ``out`` with a progress bar (a stage of the demo and the study)."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from afp.sim.collect import CollectConfig, collect
 
-    d = cfg.data
-    config = CollectConfig(d.task, episodes, setting, tuple(d.cameras), d.size, seed)
+    config = CollectConfig(d.task, episodes, setting, tuple(d.cameras), d.size, seed, parts=parts)
     with Progress(TextColumn("  {task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                   TimeElapsedColumn()) as bar:
         job = bar.add_task(f"{d.task} {setting} seeds {seed}+", total=episodes, info="")
@@ -146,10 +147,10 @@ def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str) -
 def _diagnose_stage(cfg: DemoConfig, paths: DemoPaths, policies: dict[str, str]) -> dict[str, Any]:
     from afp.diagnose.run import diagnose
 
-    report = diagnose(cfg.policy.adapter, policies, {s: str(paths.diag[s]) for s in SETTINGS}, paths.diagnose,
+    report = diagnose(cfg.policy.adapter, policies, {s: str(p) for s, p in paths.diag.items()}, paths.diagnose,
                       masks="auto", frames=cfg.eval.diag_frames, seed=0, log=lambda m: print(f"  {m}"))
     return {"report": str(paths.diagnose / "report.json"), "overlays": str(paths.diagnose / "overlays.png"),
-            "results": report["results"]}
+            "results": report["results"], "gaps": report["gaps"], "metrics": report["metrics"]}
 
 
 def _eval_stage(cfg: DemoConfig, paths: DemoPaths, which: str, setting: str, policy_dir: str) -> dict[str, Any]:
@@ -183,22 +184,23 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "demo_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
-    paths = DemoPaths(out)
+    diag_settings, eval_settings = tuple(cfg.diagnosis_settings()), tuple(dict.fromkeys(cfg.eval.settings))
+    paths = DemoPaths(out, diag_settings, eval_settings)
     use_masker = cfg.masks == "predicted"
-    total = 4 + (2 if use_masker else 0) + 2 + 1 + len(POLICIES) * len(SETTINGS)
+    total = 2 + len(diag_settings) + (2 if use_masker else 0) + 2 + 1 + len(POLICIES) * len(eval_settings)
     runner = StageRunner(out, cfg.fingerprint(), total, log=log)
     t_start = time.perf_counter()
     d = cfg.data
     collected = {
         "masker": runner.run("collect_masker", f"collect {d.masker_episodes} labelled ID episodes for the masker",
-                             lambda: _collect_stage(cfg, paths.masker_set, d.masker_episodes, d.masker_seed, "id")),
+                             lambda: collect_stage(cfg.data, paths.masker_set, d.masker_episodes, d.masker_seed, "id")),
         "train": runner.run("collect_train", f"collect {d.train_episodes} ID demonstrations for fine-tuning",
-                            lambda: _collect_stage(cfg, paths.train_set, d.train_episodes, d.train_seed, "id")),
+                            lambda: collect_stage(cfg.data, paths.train_set, d.train_episodes, d.train_seed, "id")),
     }
-    for s in SETTINGS:
+    for s in diag_settings:
         collected[f"heldout_{s}"] = runner.run(
             f"collect_heldout_{s}", f"collect {d.diag_episodes} held-out {s.upper()} episodes for the diagnosis",
-            lambda s=s: _collect_stage(cfg, paths.diag[s], d.diag_episodes, d.diag_seed, s))
+            lambda s=s: collect_stage(cfg.data, paths.diag[s], d.diag_episodes, d.diag_seed, s, parts=("all",)))
     masker: dict[str, Any] = {}
     if use_masker:
         masker["train"] = runner.run("masker_train", f"train the mask predictor ({cfg.masker.max_steps} steps)",
@@ -211,10 +213,10 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
     runs = {p: runner.run(f"finetune_{p}", f"fine-tune ACT {p} ({cfg.policy.steps} steps)",
                           lambda p=p: _finetune_stage(cfg, paths, p, masks)) for p in POLICIES}
     policies = {p: runs[p]["policy"] for p in POLICIES}
-    diag = runner.run("diagnose", "grounding diagnosis on held-out ID and OOD frames",
+    diag = runner.run("diagnose", f"grounding and open-loop diagnosis on held-out {', '.join(diag_settings)} frames",
                       lambda: _diagnose_stage(cfg, paths, policies))
     evals = {p: {s: runner.run(f"eval_{p}_{s}", f"roll out {p} in {s.upper()} ({cfg.eval.episodes} episodes)",
-                               lambda p=p, s=s: _eval_stage(cfg, paths, p, s, policies[p])) for s in SETTINGS}
+                               lambda p=p, s=s: _eval_stage(cfg, paths, p, s, policies[p])) for s in eval_settings}
              for p in POLICIES}
     result = {
         "config": cfg.model_dump(mode="json"), "fingerprint": cfg.fingerprint(), "machine": machine_facts(),

@@ -27,20 +27,94 @@ def _fmt_rate(e: dict[str, Any]) -> str:
     return f"{e['successes']}/{e['episodes']} = {e['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
+def _get(d: dict[str, Any], *keys: str) -> Any:
+    for k in keys:
+        if not isinstance(d, dict) or k not in d:
+            return None
+        d = d[k]
+    return d
+
+
 def headline(result: dict[str, Any]) -> list[dict[str, str]]:
     """One row per policy: the numbers the issue asks for, formatted with their 95% intervals."""
     rows = []
     diag = result["diagnose"]["results"]
+    gaps = result["diagnose"].get("gaps", {})
     for p, run in result["finetune"].items():
         rate = run.get("projection_rate")
-        rows.append({
+        d = diag[p]
+        row = {
             "policy": p,
-            "Soft-IoU ID": _fmt_ci(diag[p]["id"]["soft_iou"]), "Soft-IoU OOD": _fmt_ci(diag[p]["ood"]["soft_iou"]),
-            "EMD ID": _fmt_ci(diag[p]["id"]["emd"]), "EMD OOD": _fmt_ci(diag[p]["ood"]["emd"]),
-            "success ID": _fmt_rate(result["eval"][p]["id"]), "success OOD": _fmt_rate(result["eval"][p]["ood"]),
-            "PCGrad trigger rate": f"{rate:.2f}" if rate is not None else "-",
-            "final action loss": f"{run['last'].get('action_loss', float('nan')):.4f}",
-        })  # fmt: skip
+            "Soft-IoU ID": _fmt_ci(d["id"]["soft_iou"]), "Soft-IoU OOD": _fmt_ci(_get(d, "ood", "soft_iou")),
+            "object Soft-IoU ID": _fmt_ci(d["id"].get("object_soft_iou")),
+            "object Soft-IoU OOD": _fmt_ci(_get(d, "ood", "object_soft_iou")),
+            "EMD ID": _fmt_ci(d["id"]["emd"]), "EMD OOD": _fmt_ci(_get(d, "ood", "emd")),
+            "object EMD ID": _fmt_ci(d["id"].get("object_emd")), "object EMD OOD": _fmt_ci(_get(d, "ood", "object_emd")),
+            "action error ID": _fmt_ci(d["id"].get("action_error"), 4),
+            "action error OOD": _fmt_ci(_get(d, "ood", "action_error"), 4),
+            "action error gap OOD-ID": _fmt_ci(_get(gaps, p, "ood", "action_error"), 4),
+            "cue share ID": _fmt_ci(d["id"].get("cue_share")), "cue share OOD": _fmt_ci(_get(d, "ood", "cue_share")),
+            "distractor share OOD": _fmt_ci(_get(d, "ood", "distractor_share")),
+        }  # fmt: skip
+        for s, e in result["eval"][p].items():
+            row[f"success {s.upper()}"] = _fmt_rate(e)
+        row["PCGrad trigger rate"] = f"{rate:.2f}" if rate is not None else "-"
+        row["final action loss"] = f"{run['last'].get('action_loss', float('nan')):.4f}"
+        rows.append(row)
+    return rows
+
+
+def split_rows(result: dict[str, Any]) -> list[dict[str, str]]:
+    """Per policy and held-out setting (ID, OOD and its parts): the behavioural measures and the gap to ID."""
+    rows = []
+    gaps = result["diagnose"].get("gaps", {})
+    for p, per in result["diagnose"]["results"].items():
+        for s, r in per.items():
+            rows.append({"policy": p, "setting": s, "episodes": str(r.get("episodes", "-")),
+                         "action error": _fmt_ci(r.get("action_error"), 4),
+                         "gap to ID": _fmt_ci(_get(gaps, p, s, "action_error"), 4) if s != "id" else "-",
+                         "Soft-IoU": _fmt_ci(r.get("soft_iou")), "object Soft-IoU": _fmt_ci(r.get("object_soft_iou")),
+                         "cue share": _fmt_ci(r.get("cue_share")), "cue area": _fmt_ci(r.get("cue_area")),
+                         "distractor share": _fmt_ci(r.get("distractor_share"))})
+    return rows
+
+
+def contrasts(result: dict[str, Any], a: str = "direct", b: str = "afp") -> list[dict[str, Any]]:
+    """``b - a`` per measure and setting, paired on episodes (diagnosis) or scene seeds (rollouts)."""
+    from afp.diagnose.run import policy_contrast
+    from afp.diagnose.stats import paired_success
+
+    diag = result["diagnose"]["results"]
+    if a not in diag or b not in diag:
+        return []
+    out = []
+    for s in diag[a]:
+        for m in ("action_error", "soft_iou", "object_soft_iou", "cue_share", "distractor_share"):
+            c = policy_contrast(diag, a, b, m, s)
+            if c is not None and c["pairs"]:
+                out.append({"measure": m, "setting": s, "kind": "difference", **c})
+        if s != "id":
+            c = policy_contrast(diag, a, b, "action_error", s, base="id")
+            if c is not None and c["pairs"]:
+                out.append({"measure": "action_error gap to id", "setting": s, "kind": "difference of gaps", **c})
+    for s in result["eval"].get(a, {}):
+        if s not in result["eval"].get(b, {}):
+            continue
+        ra = {r["seed"]: bool(r["success"]) for r in result["eval"][a][s]["rollouts"]}
+        rb = {r["seed"]: bool(r["success"]) for r in result["eval"][b][s]["rollouts"]}
+        ps = paired_success(ra, rb)
+        out.append({"measure": "success", "setting": s, "kind": "paired success", "mean": ps["diff"], **ps})
+    return out
+
+
+def _contrast_rows(cs: list[dict[str, Any]]) -> list[dict[str, str]]:
+    rows = []
+    for c in cs:
+        digits = 4 if c["measure"].startswith("action_error") else 3
+        extra = (f"AFP-only {c['only_b']}, direct-only {c['only_a']}, both {c['both']}; McNemar p = {c['mcnemar_p']:.3f}"
+                 if c["kind"] == "paired success" else "")
+        rows.append({"measure": c["measure"], "setting": c["setting"], "AFP - direct [95%]": _fmt_ci(c, digits),
+                     "pairs": str(c["pairs"]), "note": extra})
     return rows
 
 
@@ -48,26 +122,71 @@ def _overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
     return a[0] <= b[1] and b[0] <= a[1]
 
 
+def _excludes_zero(d: dict[str, Any]) -> bool:
+    return d["lo"] == d["lo"] and (d["lo"] > 0 or d["hi"] < 0)
+
+
+def _sign_word(d: dict[str, Any], higher: str = "higher", lower: str = "lower") -> str:
+    return higher if d["mean"] > 0 else (lower if d["mean"] < 0 else "the same")
+
+
 def verdicts(result: dict[str, Any]) -> list[str]:
-    """Plain sentences comparing AFP with direct, each decided by whether the 95% intervals overlap."""
+    """Plain sentences comparing AFP with direct, each decided by its 95% interval(s)."""
     out = []
     diag = result["diagnose"]["results"]
     for s in ("id", "ood"):
+        if s not in diag["afp"] or s not in diag["direct"]:
+            continue
         a, d = diag["afp"][s]["soft_iou"], diag["direct"][s]["soft_iou"]
         if a["n"] and d["n"]:
             sep = not _overlap((a["lo"], a["hi"]), (d["lo"], d["hi"]))
             better = "higher" if a["mean"] > d["mean"] else "lower"
             out.append(f"Grounding, {s.upper()}: AFP's Soft-IoU is {better} than direct's ({a['mean']:.3f} vs {d['mean']:.3f}); "
                        + ("the 95% intervals do not overlap." if sep else "the 95% intervals overlap, so this sample does not separate them."))
-    for s in ("id", "ood"):
+    cs = contrasts(result)
+    by = {(c["measure"], c["setting"]): c for c in cs}
+    for s in diag["direct"]:
+        c = by.get(("object_soft_iou", s))
+        if c is not None and s in ("id", "ood"):
+            out.append(f"Grounding on the task objects alone (no robot), {s.upper()}: AFP minus direct Soft-IoU = {_fmt_ci(c)}; "
+                       + (f"AFP is {_sign_word(c)}." if _excludes_zero(c) else "the interval includes 0: no difference shown."))
+    for s in diag["direct"]:
+        c = by.get(("action_error", s))
+        if c is not None:
+            out.append(f"Open-loop action error, {s}: AFP minus direct = {_fmt_ci(c, 4)} (paired over {c['pairs']} episodes); "
+                       + (f"AFP's error is {_sign_word(c)}." if _excludes_zero(c) else "the interval includes 0: no difference shown."))
+    gaps = result["diagnose"].get("gaps", {})
+    for p in ("direct", "afp"):
+        for s, g in gaps.get(p, {}).items():
+            ae = g.get("action_error")
+            if ae is None or not ae["pairs"]:
+                continue
+            out.append(f"Cost of the shift for {p}, {s} minus id action error = {_fmt_ci(ae, 4)}; "
+                       + ((f"the shift {'raises' if ae['mean'] > 0 else 'lowers'} its error.") if _excludes_zero(ae)
+                          else "the interval includes 0: no cost shown."))
+    for s in diag["direct"]:
+        c = by.get(("action_error gap to id", s))
+        if c is not None:
+            out.append(f"Does AFP lose less under {s}? AFP's gap minus direct's = {_fmt_ci(c, 4)}; "
+                       + ((f"AFP's gap is {_sign_word(c, 'larger', 'smaller')}.") if _excludes_zero(c)
+                          else "the interval includes 0: no difference shown."))
+    for s in diag["direct"]:
+        dc, ac = diag["direct"][s].get("cue_share"), diag["afp"][s].get("cue_share")
+        c = by.get(("cue_share", s))
+        if dc and ac and c is not None:
+            area = diag["direct"][s].get("cue_area", {}).get("mean", float("nan"))
+            out.append(f"Attention on the shortcut cue, {s}: direct {dc['mean']:.3f}, AFP {ac['mean']:.3f} (uniform attention would give "
+                       f"{area:.3f}); AFP minus direct = {_fmt_ci(c)}: "
+                       + (f"AFP looks at the cue {'more' if c['mean'] > 0 else 'less'}." if _excludes_zero(c) else "no difference shown."))
+    for c in cs:
+        if c["kind"] != "paired success":
+            continue
+        s = c["setting"]
         a, d = result["eval"]["afp"][s], result["eval"]["direct"][s]
-        diff = a["success_rate"] - d["success_rate"]
-        sep = not _overlap(tuple(a["wilson95"]), tuple(d["wilson95"]))
-        verb = "higher" if diff > 0 else ("lower" if diff < 0 else "the same")
-        out.append(f"Success, {s.upper()}: AFP {a['successes']}/{a['episodes']} vs direct {d['successes']}/{d['episodes']} "
-                   f"({verb}{'' if diff == 0 else f' by {abs(diff):.2f}'}); "
-                   + ("the Wilson intervals do not overlap." if sep else "the Wilson intervals overlap: no difference shown at this number of rollouts."))
-    if all(result["eval"][p][s]["successes"] == 0 for p in result["eval"] for s in ("id", "ood")):
+        out.append(f"Success, {s.upper()}: AFP {a['successes']}/{a['episodes']} vs direct {d['successes']}/{d['episodes']}; "
+                   f"paired on {c['pairs']} shared scene seeds the difference is {_fmt_ci(c, 2)} (McNemar p = {c['mcnemar_p']:.3f}); "
+                   + ("the interval excludes 0." if _excludes_zero(c) else "the interval includes 0: no difference shown at this number of rollouts."))
+    if all(result["eval"][p][s]["successes"] == 0 for p in result["eval"] for s in result["eval"][p]):
         out.append("Neither policy solved any rollout: at this training budget the success comparison says nothing about AFP.")
     return out
 
@@ -104,13 +223,13 @@ def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         {"item": "cameras, image size", "value": f"{', '.join(c['data']['cameras'])}; {c['data']['size']} px"},
         {"item": "fine-tuning set", "value": f"{col['train']['episodes']} ID episodes, {col['train']['frames']} frames, seeds {col['train']['kept_seeds'][:1]}.. (expert failures {col['train']['failures']})"},
         {"item": "masker labelled set", "value": f"{col['masker']['episodes']} ID episodes, seeds from {c['data']['masker_seed']}"},
-        {"item": "held-out diagnosis sets", "value": f"{col['heldout_id']['episodes']} ID + {col['heldout_ood']['episodes']} OOD episodes, same seeds from {c['data']['diag_seed']} (same layouts; OOD adds 3-5 distractors)"},
+        {"item": "held-out diagnosis sets", "value": ", ".join(f"{v['episodes']} {k.removeprefix('heldout_')}" for k, v in col.items() if k.startswith("heldout_")) + f" episodes, same seeds from {c['data']['diag_seed']} (same layouts; OOD moves the cue and adds 3-5 distractors)"},
         {"item": "masks the AFP run trains on", "value": "predicted by the masker" if c["masks"] == "predicted" else "ground truth (--masks gt)"},
         {"item": "policy", "value": f"{c['policy']['adapter']} (ACT adapter), overrides {c['policy']['overrides'] or 'none'}"},
         {"item": "fine-tuning budget (both runs)", "value": f"{c['policy']['steps']} steps, batch {c['policy']['batch_size']}, lr {c['policy']['lr']}, seed {c['policy']['seed']}"},
         {"item": "AFP run", "value": f"lambda {c['policy']['lam']}, mode {c['policy']['mode']}"},
         {"item": "rollouts", "value": f"{c['eval']['episodes']} per policy and setting, scene seeds {c['eval']['seed']}.. (identical for both policies), horizon {c['eval']['horizon'] or 'task default'}"},
-        {"item": "diagnosis", "value": f"{c['eval']['diag_frames']} seeded frames per setting, Soft-IoU and EMD vs ground-truth masks, 95% t-intervals"},
+        {"item": "diagnosis", "value": f"{c['eval']['diag_frames']} seeded frames per setting over {c['data']['diag_episodes']} episodes; Soft-IoU, EMD (full and object-only masks), cue/distractor attention share, open-loop action error; 95% bootstrap intervals resampling episodes"},
         {"item": "machine", "value": ", ".join(f"{k} {v}" for k, v in result["machine"].items())},
     ]  # fmt: skip
     return rows
@@ -126,7 +245,10 @@ def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
         "masks": str(figures.masks_figure(paths.train_set, predicted, cams, fig / "masks.png")),
         "curves": str(figures.curves_figure({p: Path(r["log"]) for p, r in result["finetune"].items()}, fig / "curves.png")),
     }
+    result["figures"]["measures"] = str(figures.measures_figure(result["diagnose"]["results"], fig / "measures.png"))
     result["headline"] = headline(result)
+    result["splits"] = split_rows(result)
+    result["contrasts"] = contrasts(result)
     result["verdicts"] = verdicts(result)
     atomic_write_text(paths.out / "report.json", json.dumps(result, indent=2, default=str))
     atomic_write_text(paths.out / "report.html", render_html(result))
@@ -142,9 +264,18 @@ def render_html(result: dict[str, Any]) -> str:
                      "pipeline runs end to end; its numbers say nothing about AFP.</p>")
     parts.append("<h2>Headline: direct vs AFP</h2>" + _table(result["headline"]))
     parts.append("<p class='note'>Soft-IoU (higher is better) and EMD in token cells (lower is better) against ground-truth "
-                 "masks on held-out frames: mean [95% t-interval]. Success: successes/rollouts = rate [Wilson 95% interval]. "
+                 "masks (objects + robot; 'object': the task objects alone) on held-out frames: mean [95% interval, bootstrap over episodes]. "
+                 "Action error: open-loop, lower is better. Success: successes/rollouts = rate [Wilson 95% interval]. "
                  "PCGrad trigger rate: fraction of AFP steps whose gradients conflicted and were projected.</p>")
     parts.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in result["verdicts"]) + "</ul>")
+    parts.append("<h2>Behaviour under shift: ID, OOD and its parts</h2>" + _table(result["splits"]))
+    parts.append("<p class='note'>Held-out demonstrations with the same scene seeds in every setting (the same layouts). "
+                 "ood_cue: the cue moved, no distractors; ood_distractors: distractors, the cue at its ID place; ood: both. "
+                 "Action error: the policy's open-loop L1 on normalised actions against the scripted expert's action chunk. "
+                 "Cue/distractor share: attention mass on those pixels; cue area: what uniform attention would put there. "
+                 "Gap to ID: paired over episodes. Every interval resamples episodes (2000 bootstrap draws), never frames.</p>")
+    parts.append(_img(result["figures"]["measures"], "behavioural measures"))
+    parts.append("<h2>AFP minus direct, paired</h2>" + _table(_contrast_rows(result["contrasts"])))
     parts.append("<h2>Setup</h2>" + _table(_setup_rows(result)))
     parts.append("<h2>Scenes: ID and OOD</h2>" + _img(result["figures"]["scenes"], "scenes"))
     mk = result.get("masker")

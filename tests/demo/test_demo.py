@@ -25,7 +25,8 @@ def quick_demo(tmp_path_factory) -> tuple[Path, str]:
 def test_quick_demo_runs_every_stage_and_prints_the_headline(quick_demo):
     out, output = quick_demo
     stages = json.loads((out / "stages.json").read_text())["stages"]
-    assert list(stages) == ["collect_masker", "collect_train", "collect_heldout_id", "collect_heldout_ood", "masker_train",
+    assert list(stages) == ["collect_masker", "collect_train", "collect_heldout_id", "collect_heldout_ood",
+                            "collect_heldout_ood_cue", "collect_heldout_ood_distractors", "masker_train",
                             "masks_predict", "finetune_direct", "finetune_afp", "diagnose",
                             "eval_direct_id", "eval_direct_ood", "eval_afp_id", "eval_afp_ood"]
     assert all(s["seconds"] > 0 for s in stages.values())
@@ -60,7 +61,7 @@ def test_rerun_resumes_every_finished_stage(quick_demo):
     before = json.loads((out / "stages.json").read_text())
     r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out)])
     assert r.exit_code == 0, r.output
-    assert r.output.count("done earlier") == 13 and " ...\n" not in r.output  # no stage started again
+    assert r.output.count("done earlier") == 15 and " ...\n" not in r.output  # no stage started again
     assert json.loads((out / "stages.json").read_text()) == before
 
 
@@ -78,25 +79,36 @@ def test_bad_options_are_named(tmp_path):
 
 
 def test_verdicts_follow_the_intervals():
-    """The report's sentences are decided by the numbers: overlapping intervals never claim a difference."""
-    def ev(k, n, lo, hi):
-        return {"successes": k, "episodes": n, "success_rate": k / n, "wilson95": [lo, hi]}
+    """The report's sentences are decided by the numbers: intervals that include 0 never claim a difference."""
+    def ev(successes):
+        return {"successes": sum(successes), "episodes": len(successes), "success_rate": sum(successes) / len(successes),
+                "wilson95": [0.0, 1.0], "rollouts": [{"seed": 1000 + i, "success": ok} for i, ok in enumerate(successes)]}
 
-    def ci(m, lo, hi):
-        return {"mean": m, "lo": lo, "hi": hi, "n": 10}
+    def ci(m, lo, hi, per=None):
+        return {"mean": m, "lo": lo, "hi": hi, "n": 10, "per_episode": per or {}}
 
+    eps = [str(2000 + i) for i in range(6)]
+    same = {e: 0.1 for e in eps}
     result = {
         "diagnose": {"results": {
-            "afp": {"id": {"soft_iou": ci(0.5, 0.45, 0.55)}, "ood": {"soft_iou": ci(0.30, 0.2, 0.4)}},
-            "direct": {"id": {"soft_iou": ci(0.2, 0.15, 0.25)}, "ood": {"soft_iou": ci(0.33, 0.25, 0.41)}}}},
-        "eval": {"afp": {"id": ev(9, 10, 0.6, 0.98), "ood": ev(8, 10, 0.49, 0.94)},
-                 "direct": {"id": ev(9, 10, 0.6, 0.98), "ood": ev(1, 10, 0.02, 0.4)}},
+            "afp": {"id": {"soft_iou": ci(0.5, 0.45, 0.55), "action_error": ci(0.1, 0.1, 0.1, same)},
+                    "ood": {"soft_iou": ci(0.30, 0.2, 0.4), "action_error": ci(0.1, 0.1, 0.1, same)}},
+            "direct": {"id": {"soft_iou": ci(0.2, 0.15, 0.25), "action_error": ci(0.1, 0.1, 0.1, same)},
+                       "ood": {"soft_iou": ci(0.33, 0.25, 0.41),
+                               "action_error": ci(0.3, 0.2, 0.4, {e: 0.2 + 0.04 * k for k, e in enumerate(eps)})}}},
+            "gaps": {}},
+        "eval": {"afp": {"id": ev([True] * 9 + [False]), "ood": ev([True] * 8 + [False] * 2)},
+                 "direct": {"id": ev([True] * 9 + [False]), "ood": ev([True] + [False] * 9)}},
     }  # fmt: skip
     v = verdicts(result)
     assert "higher" in v[0] and "do not overlap" in v[0]
     assert "lower" in v[1] and "overlap, so this sample does not separate" in v[1]
-    assert "the same" in v[2] and "no difference shown" in v[2]
-    assert "higher by 0.70" in v[3] and "do not overlap" in v[3]
+    ae = [x for x in v if x.startswith("Open-loop action error")]
+    assert "includes 0" in ae[0] and "AFP's error is lower" in ae[1]  # ID identical; OOD direct is worse on every episode
+    gap = next(x for x in v if x.startswith("Does AFP lose less under ood"))
+    assert "AFP's gap is smaller" in gap
+    succ = [x for x in v if x.startswith("Success")]
+    assert "includes 0" in succ[0] and "excludes 0" in succ[1] and "McNemar p = 0.016" in succ[1]  # 7 discordant pairs
     assert not any("Neither policy" in x for x in v)
 
 
