@@ -33,7 +33,14 @@ class ArmSpec(_Strict):
     lam: float | None = Field(None, ge=0, description="None: policy.lam")
     detach_normaliser: bool = False
     sink_aware: bool = Field(False, description="leave out the tokens the direct policy parks attention on (blank frames)")
+    paste: float = Field(0.0, ge=0, le=1, description="distractor-paste augmentation: share of fine-tuning frames with pasted patches")
     note: str = ""
+
+    @model_validator(mode="after")
+    def _check(self) -> "ArmSpec":
+        if self.paste > 0 and self.masks != "gt":
+            raise ValueError(f"arm {self.name}: paste works on the ground-truth masks only (masks='gt')")
+        return self
 
 
 class MaskVariants(_Strict):
@@ -69,6 +76,7 @@ def default_arms() -> list[ArmSpec]:
         A(name="shuffled", masks="shuffled", note="control: each frame gets a mask from another episode"),
         A(name="object_weighted", masks="object_weighted", note="beyond the paper: objects weigh more than the robot"),
         A(name="sink_aware", sink_aware=True, note="beyond the paper: sink tokens left out of the target and attention"),
+        A(name="paste", paste=0.5, note="beyond the paper: random textured patches, zero mask under them, in half the frames"),
     ]  # fmt: skip
 
 

@@ -48,8 +48,12 @@ def checkpoints(cfg: StudyConfig) -> list[int]:
     return ks + [total]
 
 
+def _train_set(paths: StudyPaths, arm: ArmSpec) -> Path:
+    return paths.out / "data" / f"train_paste_{arm.paste:g}" if arm.paste > 0 else paths.train
+
+
 def _mask_path(cfg: StudyConfig, paths: StudyPaths, arm: ArmSpec) -> str:
-    return str(paths.train / MASK_STORE_DIRNAME) if arm.masks == "gt" else str(paths.masks / arm.masks)
+    return str(_train_set(paths, arm) / MASK_STORE_DIRNAME) if arm.masks == "gt" else str(paths.masks / arm.masks)
 
 
 def _afp_block(cfg: StudyConfig, arm: ArmSpec, sinks: list[int]) -> dict[str, Any]:
@@ -67,7 +71,7 @@ def _train_segment(cfg: StudyConfig, paths: StudyPaths, arm: ArmSpec, step: int,
     run = paths.arm(arm.name) / "run"
     afp = _afp_block(cfg, arm, sinks)
     fc = FinetuneConfig(
-        adapter=p.adapter, dataset=str(paths.train), masks=_mask_path(cfg, paths, arm), policy=dict(p.overrides),
+        adapter=p.adapter, dataset=str(_train_set(paths, arm)), masks=_mask_path(cfg, paths, arm), policy=dict(p.overrides),
         output_dir=run, steps=step, batch_size=p.batch_size, seed=p.seed, log_every=p.log_every,
         save_every=cfg.eval.eval_every, keep_checkpoints=1, optim={"lr": p.lr}, afp=afp,
     )  # fmt: skip
@@ -136,8 +140,9 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
     ks = checkpoints(cfg)
     kinds = sorted({a.masks for a in arms} - {"gt"})
     sink_arms = any(a.sink_aware for a in arms)
+    pastes = sorted({a.paste for a in arms if a.paste > 0})
     rollouts = cfg.eval.settings if cfg.eval.episodes > 0 else []
-    total = 1 + len(settings) + len(kinds) + int(sink_arms) + len(arms) * (2 * len(ks) + len(rollouts))
+    total = 1 + len(settings) + len(kinds) + len(pastes) + int(sink_arms) + len(arms) * (2 * len(ks) + len(rollouts))
     runner = StageRunner(out, cfg.fingerprint(), total, log=log)
     t0 = time.perf_counter()
     d = cfg.data
@@ -150,6 +155,12 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
             lambda s=s: collect_stage(d, paths.diag[s], d.diag_episodes, d.diag_seed, s, ("all",)))
     masks = {k: runner.run(f"masks_{k}", f"derive the {k} mask store",
                            lambda k=k: derive_store(paths.train, k, paths.masks / k, cfg.variants)) for k in kinds}
+    from afp.study.paste import paste_dataset
+
+    for q in pastes:
+        masks[f"paste_{q:g}"] = runner.run(
+            f"paste_{q:g}", f"paste random patches into {q:.0%} of the fine-tuning frames",
+            lambda q=q: paste_dataset(paths.train, paths.out / "data" / f"train_paste_{q:g}", prob=q, seed=cfg.variants.seed))
     results: dict[str, Any] = {}
     sinks: dict[str, Any] = {}
     for arm in arms:

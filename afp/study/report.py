@@ -53,6 +53,7 @@ def rows(result: dict[str, Any]) -> list[dict[str, str]]:
             "arm": name, "masks": spec["masks"], "mode": afp["mode"], "lambda": f"{afp['lam']:g}",
             "detached": "yes" if afp.get("detach_normaliser") else "-",
             "sinks left out": str(len(afp.get("exclude_tokens") or [])) if spec.get("sink_aware") else "-",
+            "paste": f"{spec['paste']:.0%}" if spec.get("paste") else "-",
             "final action loss": f"{seg['last'].get('action_loss', float('nan')):.4f}",
             "PCGrad rate": f"{seg['projection_rate']:.2f}" if seg.get("projection_rate") is not None else "-",
             "Soft-IoU ID": _fmt_ci(_measure(arm, "id", "soft_iou")), "Soft-IoU OOD": _fmt_ci(_measure(arm, "ood", "soft_iou")),

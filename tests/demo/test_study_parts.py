@@ -117,3 +117,29 @@ def test_study_config_checks_its_arms():
         StudyConfig.model_validate({"arms": [{"name": "a"}, {"name": "a"}], "reference": "a"})
     with pytest.raises(ValueError, match="direct"):
         StudyConfig.model_validate({"arms": [{"name": "s", "sink_aware": True}], "reference": "s"})
+
+
+def test_paste_patches_zero_the_mask_only_under_the_patches():
+    from afp.study.paste import paste_patches
+
+    img = np.zeros((32, 32, 3), np.float32)
+    mask = np.ones((32, 32), np.float32)
+    out, m = paste_patches(img, mask, np.random.default_rng(0))
+    changed = np.abs(out - img).sum(-1) > 0
+    # textures are >= 0.05 everywhere, so on a black image "changed" is exactly where a patch landed
+    assert changed.any() and np.array_equal(m < 1, changed) and (m[changed] == 0).all()
+    assert (img == 0).all() and (mask == 1).all()  # inputs untouched
+
+
+def test_paste_dataset_copies_the_set_with_pasted_frames(toy_dataset, tmp_path):
+    from afp.masker.sources import open_lerobot
+    from afp.study.paste import paste_dataset
+
+    rep = paste_dataset(toy_dataset, tmp_path / "pasted", prob=0.5, seed=0)
+    assert rep["frames"] == 48 and 10 < rep["pasted_frames"] < 38
+    src, new = open_lerobot(toy_dataset), open_lerobot(tmp_path / "pasted")
+    assert len(new) == len(src) and torch.equal(new[5]["action"], src[5]["action"])
+    gt, pm = MaskStore(toy_dataset / MASK_STORE_DIRNAME), MaskStore(tmp_path / "pasted" / MASK_STORE_DIRNAME)
+    cam = sorted(gt.cameras)[0]
+    a, b = gt.read_episode(0)[cam], pm.read_episode(0)[cam]
+    assert a.shape == b.shape and (b <= a + 1e-3).all() and (b < a - 0.5).any()
