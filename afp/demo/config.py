@@ -110,7 +110,7 @@ class DemoConfig(_Strict):
 
 QUICK: dict[str, Any] = {
     "preset": "quick",
-    "data": {"size": 64, "train_episodes": 3, "masker_episodes": 2, "diag_episodes": 2, "workers": 1},
+    "data": {"size": 64, "train_episodes": 3, "masker_episodes": 2, "diag_episodes": 1, "workers": 1},
     "masker": {"max_steps": 4, "batch_size": 2},
     "policy": {"steps": 12, "batch_size": 4, "log_every": 4},
     "eval": {"episodes": 1, "horizon": 30, "diag_frames": 8},

@@ -44,6 +44,16 @@ def test_quick_demo_report_holds_the_numbers_and_inline_pictures(quick_demo):
             assert e["episodes"] == 1 and e["seed"] == 1000 and 0 <= e["wilson95"][0] <= e["wilson95"][1] <= 1
             d = report["diagnose"]["results"][p][s]
             assert d["soft_iou"]["n"] > 0 and 0 <= d["soft_iou"]["mean"] <= 1 and d["emd"]["mean"] >= 0
+    diag = report["diagnose"]
+    for p in ("direct", "afp"):
+        for s in ("id", "ood", "ood_cue", "ood_distractors"):
+            d = diag["results"][p][s]
+            assert d["action_error"]["mean"] > 0 and d["episodes"] == 1 and {"cue_share", "object_soft_iou"} <= set(d)
+        assert diag["gaps"][p]["ood_cue"]["action_error"]["pairs"] == 1  # the same scene seed in both settings
+    assert diag["results"]["direct"]["id"]["distractor_share"]["mean"] == 0  # nothing to look at in ID
+    assert diag["results"]["direct"]["ood_distractors"]["distractor_area"]["mean"] > 0
+    assert {"action_error", "cue_share", "success"} <= {c["measure"] for c in report["contrasts"]}
+    assert len(report["splits"]) == 8 and any(v.startswith("Open-loop action error") for v in report["verdicts"])
     afp_run, direct_run = report["finetune"]["afp"], report["finetune"]["direct"]
     assert 0 <= afp_run["projection_rate"] <= 1 and direct_run["projection_rate"] is None
     assert "afp_loss" in direct_run["last"]  # measured (monitor) in the direct run, for the curves
@@ -51,7 +61,7 @@ def test_quick_demo_report_holds_the_numbers_and_inline_pictures(quick_demo):
     assert q["frames"] > 0 and 0 <= q["soft_iou"]["mean"] <= 1
     assert report["masks_used"].endswith("masks_predicted")
     html = (out / "report.html").read_text()
-    assert len(re.findall(r"src='data:image/png;base64,", html)) >= 8  # scenes, masks, overlays, curves, strips
+    assert len(re.findall(r"src='data:image/png;base64,", html)) >= 9  # scenes, masks, overlays, curves, measures, strips
     assert "not produced" not in html and "quick run" in html
     assert "src='http" not in html and "src='file" not in html  # self-contained
 
