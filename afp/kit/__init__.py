@@ -24,6 +24,7 @@ from afp.kit.hooks import forward_hooks, forward_pre_hooks, patched_attributes
 from afp.kit.probe import (
     causal_row_mask,
     check_capture_has_grad,
+    flex_probe_attention,
     in_backward,
     outside_checkpoint,
     probe_attention,
@@ -48,7 +49,7 @@ from afp.protocol import (
 __all__ = [
     "PROTOCOL_VERSION", "AdapterBase", "AdapterInfo", "AdapterOutput", "AttentionRecord", "ImageFit",
     "MissingExtraError", "PolicyStates", "TinyCase", "TokenGrid", "ViewGrid", "batch_size_of", "causal_row_mask",
-    "check_attention", "check_capture_has_grad", "check_key_length", "forward_hooks", "forward_pre_hooks",
+    "check_attention", "check_capture_has_grad", "check_key_length", "flex_probe_attention", "forward_hooks", "forward_pre_hooks",
     "in_backward", "named_trainable", "outside_checkpoint", "patched_attributes", "plain_info", "probe_attention",
     "probe_attention_rows", "recording", "reduce_action_rows", "sdpa_probe_attention", "require_package", "requires_grad_any", "toy_batch",
     "toy_case", "toy_dataset", "unwrap_policy", "view_column_slices",

@@ -42,7 +42,12 @@ __all__ = [
     "outside_checkpoint",
     "check_capture_has_grad",
     "sdpa_probe_attention",
+    "flex_probe_attention",
+    "KERNELS",
 ]
+
+#: The kernels :meth:`afp.kit.AttentionRecord.add_qk` can read a layer's rows with.
+KERNELS = ("probe", "sdpa", "flex")
 
 
 def _as_index(x: torch.Tensor | Sequence[int], name: str, device: torch.device) -> torch.Tensor:
@@ -363,6 +368,128 @@ def sdpa_probe_attention(
         out = F.scaled_dot_product_attention(q_sel, k, v, attn_mask=attn_mask, scale=scale, enable_gqa=hk != h)
         parts.append(out[..., : chunk.numel()])
     img = torch.cat(parts, dim=-1).to(torch.float32)  # [B, H, R, N]
+    if row_ok is not None:
+        img = img * row_ok[..., None].to(img.dtype)
+    return ProbeResult(_mean_over_valid_rows(img, valid_rows), valid_rows)
+
+
+class _FlexLogSumExp(torch.autograd.Function):
+    """``lse[b, h, r] = logsumexp_j(q_r . k_j * scale + mask_rj)`` from flex attention, with an exact backward.
+
+    The forward asks flex attention for the log-sum-exp alone (``return_aux=AuxRequest(lse=True)``), so the
+    forward saves only ``q`` rows, ``k`` and ``lse``. The backward is the softmax-weighted key mean,
+    ``d lse_r / d q_r = scale * sum_j P_rj k_j`` and ``d lse_r / d k_j = scale * P_rj q_r`` with
+    ``P = exp(s - lse)``, recomputed for the selected rows only (transient, never saved); written out because
+    flex attention has no backward on the CPU. The mask gets no gradient (hosts' masks are constants).
+    """
+
+    @staticmethod
+    def forward(ctx, q: torch.Tensor, k: torch.Tensor, keep: torch.Tensor | None,  # type: ignore[override]
+                bias: torch.Tensor | None, scale: float) -> torch.Tensor:
+        lse = _flex_lse(q.detach(), k.detach(), keep, bias, scale)
+        ctx.scale = scale
+        ctx.save_for_backward(q, k, lse, keep, bias)
+        return lse
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):  # type: ignore[override]
+        q_in, k_in, lse, keep, bias = ctx.saved_tensors
+        q, k = q_in.to(torch.float32), k_in.to(torch.float32)
+        b, h, r, d = q.shape
+        hk = k.shape[1]
+        g = h // hk
+        qg = q.reshape(b, hk, g, r, d)
+        s = torch.einsum("bkgrd,bkld->bkgrl", qg, k) * ctx.scale
+        s = s.reshape(b, h, r, -1)
+        if bias is not None:
+            s = s + torch.broadcast_to(bias, s.shape).to(s.dtype)
+        if keep is not None:
+            s = s.masked_fill(~torch.broadcast_to(keep, s.shape), float("-inf"))
+        w = torch.exp(s - lse.unsqueeze(-1)) * grad.to(torch.float32).unsqueeze(-1)  # [B, H, R, Lk]: g_r P_rj
+        wg = w.reshape(b, hk, g, r, -1)
+        dq = torch.einsum("bkgrl,bkld->bkgrd", wg, k).reshape(b, h, r, d) * ctx.scale
+        dk = torch.einsum("bkgrl,bkgrd->bkld", wg, qg) * ctx.scale
+        return dq.to(q_in.dtype), dk.to(k_in.dtype), None, None, None
+
+
+_COMPILED_FLEX: dict[str, object] = {}
+
+
+def _flex_lse(q: torch.Tensor, k: torch.Tensor, keep: torch.Tensor | None, bias: torch.Tensor | None,
+              scale: float) -> torch.Tensor:
+    """The log-sum-exp of the selected rows' scores through ``flex_attention`` (compiled on CUDA, eager elsewhere:
+    torch 2.11's compiled CPU flex returns no log-sum-exp)."""
+    from torch.nn.attention.flex_attention import AuxRequest, flex_attention
+
+    b, h, r, d = q.shape
+    lk = k.shape[2]
+    score_mod = None
+    if keep is not None or bias is not None:
+        kf = None if keep is None else torch.broadcast_to(keep, (b, h, r, lk))
+        bf = None if bias is None else torch.broadcast_to(bias, (b, h, r, lk)).to(q.dtype)
+
+        def score_mod(score, bi, hi, qi, ki):  # noqa: ANN001, ANN202 - flex's score_mod signature
+            if bf is not None:
+                score = score + bf[bi, hi, qi, ki]
+            if kf is not None:
+                score = torch.where(kf[bi, hi, qi, ki], score, -float("inf"))
+            return score
+
+    fn = flex_attention
+    if q.is_cuda:
+        fn = _COMPILED_FLEX.setdefault("cuda", torch.compile(flex_attention))  # type: ignore[assignment]
+    v = q.new_zeros(b, k.shape[1], lk, d)
+    with torch.no_grad():
+        _, aux = fn(q, k, v, score_mod=score_mod, scale=scale, enable_gqa=k.shape[1] != h,  # type: ignore[operator]
+                    return_aux=AuxRequest(lse=True))
+    return aux.lse.to(torch.float32)
+
+
+def flex_probe_attention(
+    q: torch.Tensor,
+    k: torch.Tensor,
+    query_rows: torch.Tensor | Sequence[int] | None,
+    key_cols: torch.Tensor | Sequence[int],
+    *,
+    mask: torch.Tensor | None = None,
+    scale: float | None = None,
+    rows_already_selected: bool = False,
+) -> ProbeResult:
+    """:func:`probe_attention` from flex attention's log-sum-exp: ``P[r, cols] = exp(q_r . k_cols * scale + mask - lse_r)``.
+
+    For hosts whose layers run ``torch.nn.attention.flex_attention``: flex returns the selected rows'
+    log-sum-exp over *all* keys (``return_aux=AuxRequest(lse=True)``), and only the image-key columns' scores
+    are formed (``[B, H, R, N_img]``, no ``R x L`` tensor saved). Exact (the normaliser is the full-key
+    softmax's), differentiable in ``q`` and ``k`` through :class:`_FlexLogSumExp`'s written-out backward.
+    Needs torch >= 2.9 (``AuxRequest``); on the CPU flex attention runs eagerly (its compiled CPU form returns
+    no log-sum-exp), on CUDA compiled.
+    """
+    b, h, _, d, hk, lk = _check_qk(q, k)
+    cols = _key_columns(key_cols, lk, q.device)
+    q_sel, keep, bias = _select_rows_and_mask(q, k, query_rows, mask, rows_already_selected)
+    n_rows = q_sel.shape[2]
+    scale = 1.0 / math.sqrt(d) if scale is None else float(scale)
+    row_ok = None
+    bias_f = None
+    if keep is not None:
+        row_ok = torch.broadcast_to(keep, (b, h, n_rows, lk)).any(dim=-1)  # [B, H, R]
+        if bias is not None:  # the additive part on allowed keys only (masked ones go through keep)
+            bias_f = torch.where(keep, bias, 0.0).to(torch.float32)
+        keep = keep | ~row_ok[..., None]  # a row with no allowed key: finite lse, zeroed below (no NaN)
+        valid_rows = row_ok.all(dim=1)
+    else:
+        valid_rows = torch.ones(b, n_rows, dtype=torch.bool, device=q.device)
+    lse = _FlexLogSumExp.apply(q_sel, k, keep, bias_f, scale)  # [B, H, R] float32
+    groups = h // hk
+    k_img = k.index_select(2, cols).to(torch.float32)  # [B, Hk, N, d]
+    qg = q_sel.to(torch.float32).reshape(b, hk, groups, n_rows, d)
+    s = (torch.einsum("bkgrd,bknd->bkgrn", qg, k_img) * scale).reshape(b, h, n_rows, -1)
+    if keep is not None:
+        keep_img = torch.broadcast_to(keep, (b, h, n_rows, lk)).index_select(-1, cols)
+        if bias_f is not None:
+            s = s + torch.broadcast_to(bias_f, (b, h, n_rows, lk)).index_select(-1, cols)
+        s = s.masked_fill(~keep_img, float("-inf"))
+    img = torch.exp(s - lse.unsqueeze(-1))  # [B, H, R, N]
     if row_ok is not None:
         img = img * row_ok[..., None].to(img.dtype)
     return ProbeResult(_mean_over_valid_rows(img, valid_rows), valid_rows)

@@ -6,8 +6,9 @@ from the full attention probabilities:
 
 - :meth:`AttentionRecord.add_probs` takes a layer's softmax output ``[B, H, Lq, Lk]`` (eager attention) and
   the action query rows; the fast path is slices and means only (:func:`afp.kit.reduce.reduce_action_rows`).
-- :meth:`AttentionRecord.add_qk` takes the layer's queries and keys (fused attention: SDPA, flash) and
-  recomputes just the selected rows (:func:`afp.kit.probe.probe_attention`).
+- :meth:`AttentionRecord.add_qk` takes the layer's queries and keys (fused attention: SDPA, flash, flex) and
+  reads just the selected rows, through the host's kind of kernel (``kernel="sdpa"`` or ``"flex"``) or the
+  plain row probe (``kernel="probe"``, :mod:`afp.kit.probe`).
 - :meth:`AttentionRecord.add` takes an a-bar the adapter reduced itself (no reference is possible then).
 
 With ``reference=True`` each call also keeps ``mean over heads and rows of P64[rows][:, key_indices]``,
@@ -22,7 +23,7 @@ from typing import Sequence
 
 import torch
 
-from afp.kit.probe import in_backward, probe_attention, sdpa_probe_attention
+from afp.kit.probe import KERNELS, flex_probe_attention, in_backward, probe_attention, sdpa_probe_attention
 from afp.kit.reduce import check_key_length, reduce_action_rows, view_column_slices
 from afp.protocol import TokenGrid
 
@@ -87,14 +88,16 @@ class AttentionRecord:
         """Record a layer from queries ``[B, H, Lq, d]`` and keys ``[B, Hk, Lk, d]`` (SDPA conventions).
 
         ``kernel="probe"`` recomputes the selected rows' scores (:func:`probe_attention`); ``kernel="sdpa"``
-        reads them through the fused SDPA kernel with the values trick (:func:`sdpa_probe_attention`).
+        reads them through the fused SDPA kernel with the values trick (:func:`sdpa_probe_attention`), for
+        hosts that run SDPA; ``kernel="flex"`` from flex attention's log-sum-exp (:func:`flex_probe_attention`),
+        for hosts that run flex attention. All three give the same rows (the tests hold them to 1e-6 in float32).
         """
         if in_backward():
             return
-        if kernel not in ("probe", "sdpa"):
-            raise ValueError(f"kernel must be 'probe' or 'sdpa', got {kernel!r}")
+        if kernel not in KERNELS:
+            raise ValueError(f"kernel must be one of {KERNELS}, got {kernel!r}")
         check_key_length(k.shape[-2], self.grid, f"layer {layer_id}")
-        fn = probe_attention if kernel == "probe" else sdpa_probe_attention
+        fn = {"probe": probe_attention, "sdpa": sdpa_probe_attention, "flex": flex_probe_attention}[kernel]
         res = fn(q, k, rows, self.grid.key_indices(), mask=mask, scale=scale, rows_already_selected=rows_already_selected)
         ref = None
         if self.reference:

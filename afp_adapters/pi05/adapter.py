@@ -12,6 +12,11 @@ Token grid. Prefix = each camera's ``(image_resolution / patch_size)^2`` SigLIP 
 in raster order, then the prompt tokens (state is discretised into the prompt; there is no state token).
 Images are fitted with ``resize_with_pad_torch`` to ``image_resolution``, padding centred.
 
+Host attention. lerobot 0.6.1's pi0.5 runs gemma's eager attention. ``PI05Adapter(attention="sdpa")`` (the
+default) switches every policy the adapter builds or loads to SDPA (:func:`afp_adapters.pi05.capture.use_sdpa`),
+for direct and AFP runs alike, and the capture then reads the action rows through SDPA too (the values trick);
+``attention="eager"`` keeps lerobot's eager attention and reads the probabilities it returns.
+
 Loading. lerobot 0.6.1's ``PI05Policy.from_pretrained`` catches load errors, prints a warning and
 returns a randomly initialised model; the kit's load compares the checkpoint's tensors (names after
 pi0.5's own key fixes, shapes, a few values) with the model, for local folders and hub ids alike.
@@ -33,9 +38,17 @@ from afp.kit import (
     recording,
     unwrap_policy,
 )
+from afp.kit import UserError
 from afp.kit.lerobot import LeRobotAdapter, config_flags
 from afp.kit.paligemma import centred_resolution_fit, siglip_tokens_per_side, trained_joint_layers
-from afp_adapters.pi05.capture import pi05_recorder
+from afp_adapters.pi05.capture import host_attention, pi05_recorder, use_sdpa
+
+#: Host attention kernels the adapter can give a policy it builds or loads.
+ATTENTION = ("sdpa", "eager")
+
+
+class HostAttentionError(UserError, ValueError):
+    """An ``attention=`` option the adapter does not know."""
 
 
 class _Name(str):
@@ -55,6 +68,25 @@ class PI05Adapter(LeRobotAdapter):
 
     name = "pi05"
     policy_type = "pi05"
+
+    def __init__(self, layers: list[int] | None = None, *, attention: str = "sdpa") -> None:
+        """``attention``: the host kernel for policies this adapter builds or loads (``"sdpa"``, or lerobot's
+        ``"eager"``); the same for direct and AFP runs, so their comparison is fair."""
+        if attention not in ATTENTION:
+            raise HostAttentionError(f"attention={attention!r} is not a host kernel afp can give pi0.5; use one of {ATTENTION}")
+        super().__init__(layers)
+        self.attention = attention
+
+    def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
+        return self._host(super().build_policy(dataset_meta, overrides))
+
+    def load_policy(self, path: str, dataset_meta: Any | None = None, **options: Any) -> nn.Module:
+        return self._host(super().load_policy(path, dataset_meta, **options))
+
+    def _host(self, policy: nn.Module) -> nn.Module:
+        if self.attention == "sdpa":
+            use_sdpa(unwrap_policy(policy))
+        return policy
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides, tiny_spec_from
@@ -128,11 +160,13 @@ class PI05Adapter(LeRobotAdapter):
         if policy is not None:
             info = self.policy_facts(policy)
             extra.update(config_flags(policy, "train_expert_only", "freeze_vision_encoder", "gradient_checkpointing"))
+            extra["host_attention"] = host_attention(unwrap_policy(policy))
         return AdapterInfo(
             name=self.name,
             policy_class="lerobot.policies.pi05.modeling_pi05.PI05Policy",
-            attention="gemma's eager_attention_forward as called by compute_layer_complete (joint VLM + expert "
-                      "attention); the probabilities it returns",
+            attention="the joint VLM + expert attention of compute_layer_complete (SDPA by default, lerobot's "
+                      "gemma eager_attention_forward with attention='eager'); eager: the probabilities it returns, "
+                      "SDPA: the action rows through the fused kernel (values trick)",
             query_rows="the last chunk_size query rows (the action/suffix tokens)",
             layers="layers whose action-row attention is trained (all layers by default); mean over layers, "
                    "heads and action rows",

@@ -1,7 +1,13 @@
 """SmolVLA (lerobot 0.6.1) adapter: AFP on the action expert's attention over every camera's image tokens.
 
-Where the attention is read: see :mod:`afp_adapters.smolvla.capture` (a recording copy of the eager
+Where the attention is read: see :mod:`afp_adapters.smolvla.capture` (a recording copy of the host's
 attention, installed as instance attributes of the one model while the capture is open).
+
+Host attention. lerobot 0.6.1's SmolVLA runs eager attention. ``SmolVLAAdapter(attention="sdpa")`` (the
+default) switches every policy the adapter builds or loads to SDPA (:func:`afp_adapters.smolvla.capture.use_sdpa`),
+for direct and AFP runs alike, and the capture then reads the action rows through SDPA as well (the values
+trick); ``attention="eager"`` keeps lerobot's eager attention and reads its probabilities. A policy made
+elsewhere keeps whatever it runs; the capture follows it.
 
 Which layers count. a-bar averages the layers whose action-expert queries are *trained*: every layer
 index that has an expert layer (``num_expert_layers`` may make some ``None``) whose query or key
@@ -36,12 +42,22 @@ from afp.kit import (
     requires_grad_any,
     unwrap_policy,
 )
+from afp.kit import UserError
 from afp.kit.lerobot import LeRobotAdapter, config_flags
 from afp_adapters.smolvla.capture import (
     expert_layers,
+    host_attention,
     smolvla_recorder,
+    use_sdpa,
     vlm_with_expert,
 )
+
+#: Host attention kernels the adapter can give a policy it builds or loads.
+ATTENTION = ("sdpa", "eager")
+
+
+class HostAttentionError(UserError, ValueError):
+    """An ``attention=`` option the adapter does not know."""
 
 
 class SmolVLAAdapter(LeRobotAdapter):
@@ -54,6 +70,25 @@ class SmolVLAAdapter(LeRobotAdapter):
 
     name = "smolvla"
     policy_type = "smolvla"
+
+    def __init__(self, layers: list[int] | None = None, *, attention: str = "sdpa") -> None:
+        """``attention``: the host kernel for policies this adapter builds or loads (``"sdpa"``, or lerobot's
+        ``"eager"``); the same for direct and AFP runs, so their comparison is fair."""
+        if attention not in ATTENTION:
+            raise HostAttentionError(f"attention={attention!r} is not a host kernel afp can give SmolVLA; use one of {ATTENTION}")
+        super().__init__(layers)
+        self.attention = attention
+
+    def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
+        return self._host(super().build_policy(dataset_meta, overrides))
+
+    def load_policy(self, path: str, dataset_meta: Any | None = None, **options: Any) -> nn.Module:
+        return self._host(super().load_policy(path, dataset_meta, **options))
+
+    def _host(self, policy: nn.Module) -> nn.Module:
+        if self.attention == "sdpa":
+            use_sdpa(unwrap_policy(policy))
+        return policy
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         from afp_adapters.smolvla.tiny import tiny_smolvla_overrides, tiny_spec_from
@@ -123,11 +158,13 @@ class SmolVLAAdapter(LeRobotAdapter):
             info = self.policy_facts(policy)
             extra.update(config_flags(policy, "train_expert_only", "freeze_vision_encoder"))
             extra["vlm_model_name"] = str(unwrap_policy(policy).config.vlm_model_name)
+            extra["host_attention"] = host_attention(vlm_with_expert(unwrap_policy(policy)))
         return AdapterInfo(
             name=self.name,
             policy_class="lerobot.policies.smolvla.modeling_smolvla.SmolVLAPolicy",
-            attention="SmolVLMWithExpertModel's eager attention (self- and cross-attention layers), read by a "
-                      "recording copy installed on the model instance",
+            attention="SmolVLMWithExpertModel's attention (self- and cross-attention layers; SDPA by default, "
+                      "lerobot's eager with attention='eager'), read by a recording copy installed on the model "
+                      "instance (SDPA: the action rows through the fused kernel, values trick)",
             query_rows="the action expert's chunk_size action-token rows",
             layers="layers whose action-expert attention is trained (all expert layers with train_expert_only); "
                    "mean over layers, heads and action rows",

@@ -14,6 +14,13 @@ The recording attention computes exactly the eager function's operations (the lo
 hands the softmax output to :meth:`afp.kit.AttentionRecord.add_probs` with the expert rows, which reduces
 it to ``[B, N_img]`` with slices and means only (and keeps a float64 reference when asked), so autograd
 keeps nothing beyond what the eager path keeps.
+
+Host on SDPA (the adapter's default, :func:`use_sdpa`): lerobot 0.6.1 runs eager attention; afp can give one
+model instance :func:`sdpa_attention` instead (the eager function's semantics through
+``scaled_dot_product_attention``, an instance attribute ``get_attention_interface`` that stays), for direct and
+AFP runs alike. A capture on such a host keeps SDPA for the forward and reads the expert rows through the
+fused kernel too (:meth:`afp.kit.AttentionRecord.add_qk` with ``kernel="sdpa"``, the values trick); it takes
+the SDPA attribute off for the block and puts the same object back on exit.
 """
 
 from __future__ import annotations
@@ -24,11 +31,15 @@ from collections import deque
 from typing import Any, Callable, ContextManager, Iterator
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from afp.kit import AttentionRecord, patched_attributes
 
-__all__ = ["PATCHED", "vlm_with_expert", "expert_layers", "recording_eager_attention", "smolvla_recorder"]
+__all__ = [
+    "PATCHED", "SdpaInterface", "expert_layers", "host_attention", "recording_eager_attention", "sdpa_attention",
+    "smolvla_recorder", "use_sdpa", "vlm_with_expert",
+]
 
 PATCHED = ("forward_attn_layer", "forward_cross_attn_layer", "get_attention_interface")
 _ALL = slice(None)
@@ -90,6 +101,66 @@ def recording_eager_attention(model: nn.Module, on_probs: Callable[[torch.Tensor
     return attention
 
 
+def sdpa_attention(attention_mask: torch.Tensor, batch_size: int, head_dim: int, query_states: torch.Tensor,
+                   key_states: torch.Tensor, value_states: torch.Tensor) -> torch.Tensor:
+    """``SmolVLMWithExpertModel.eager_attention_forward`` through ``scaled_dot_product_attention``.
+
+    Same inputs (``[B, L, H, d]`` states, a boolean ``[B, Lq, Lk]`` mask, True = attend) and output. The mask
+    becomes the additive ``0 / finfo.min`` mask the eager function's ``torch.where`` stands for, so a query
+    row with no allowed key is uniform over all keys there too (a boolean mask would give NaN or zeros), and
+    CUDA gets the memory-efficient kernel (its flash kernel takes no arbitrary mask). Grouped-query attention
+    without copying keys (``enable_gqa``). Equal to the eager function to float rounding (tested).
+    """
+    dtype = value_states.dtype
+    q = query_states.to(dtype).transpose(1, 2)
+    k = key_states.to(dtype).transpose(1, 2)
+    v = value_states.transpose(1, 2)
+    mask = torch.where(attention_mask[:, None], 0.0, torch.finfo(dtype).min).to(dtype)
+    out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, scale=head_dim**-0.5, enable_gqa=k.shape[1] != q.shape[1])
+    return out.transpose(1, 2).reshape(batch_size, -1, q.shape[1] * head_dim)
+
+
+class SdpaInterface:
+    """What ``get_attention_interface`` is on a model given :func:`use_sdpa`: returns :func:`sdpa_attention`.
+
+    A plain picklable object (not a closure), so ``deepcopy`` and ``torch.save`` of the policy keep working.
+    """
+
+    def __call__(self) -> Callable[..., torch.Tensor]:
+        return sdpa_attention
+
+
+def use_sdpa(policy_or_model: nn.Module) -> nn.Module:
+    """Make one SmolVLA instance run :func:`sdpa_attention` (idempotent); returns the argument.
+
+    An instance attribute, so other SmolVLA instances keep eager attention. Saved checkpoints are unchanged
+    (LeRobot's loader gives an eager model; the adapter's ``load_policy`` applies this again).
+    """
+    model = policy_or_model if hasattr(policy_or_model, "eager_attention_forward") else vlm_with_expert(policy_or_model)
+    current = model.__dict__.get("get_attention_interface")
+    if current is not None and not isinstance(current, SdpaInterface):
+        raise RuntimeError("this SmolVLA model's attention is patched already (an open capture?); "
+                           "switch to SDPA outside a capture")
+    if current is None:
+        model.__dict__["get_attention_interface"] = SdpaInterface()
+    return policy_or_model
+
+
+def host_attention(model: nn.Module) -> str:
+    """``"sdpa"`` where :func:`use_sdpa` switched this ``SmolVLMWithExpertModel``, else ``"eager"`` (lerobot's)."""
+    return "sdpa" if isinstance(model.__dict__.get("get_attention_interface"), SdpaInterface) else "eager"
+
+
+def recording_sdpa_attention(on_qk: Callable[[torch.Tensor, torch.Tensor, torch.Tensor, int], None]) -> Any:
+    """:func:`sdpa_attention` that first hands ``(q [B, L, H, d], k [B, L, Hk, d], mask, head_dim)`` to ``on_qk``."""
+
+    def attention(attention_mask, batch_size, head_dim, query_states, key_states, value_states):  # noqa: ANN001
+        on_qk(query_states.to(value_states.dtype), key_states.to(value_states.dtype), attention_mask, head_dim)
+        return sdpa_attention(attention_mask, batch_size, head_dim, query_states, key_states, value_states)
+
+    return attention
+
+
 class _Plan:
     """Which attention calls of the running layer carry the expert rows (a queue of row slices or None)."""
 
@@ -145,15 +216,30 @@ def smolvla_recorder(policy: nn.Module, layers: list[int]) -> Callable[[Attentio
             if rows is not None:
                 rec.add_probs(probs, rows, plan.layer, where=f"SmolVLA layer {plan.layer}")
 
+        def on_qk(q: torch.Tensor, k: torch.Tensor, mask: torch.Tensor, head_dim: int) -> None:
+            rows = plan.rows.popleft() if plan.rows else None
+            if rows is None:
+                return
+            positions = torch.arange(q.shape[1], device=q.device)[rows]
+            rec.add_qk(q.transpose(1, 2)[:, :, rows], k.transpose(1, 2), positions, plan.layer,
+                       mask=mask[:, None, rows], scale=head_dim**-0.5, rows_already_selected=True, kernel="sdpa")
+
         cls = type(model)
-        attention = recording_eager_attention(model, on_probs)
-        with patched_attributes(
-            model, "SmolVLA attention capture",
-            forward_attn_layer=_wrap_layer(cls.forward_attn_layer.__get__(model), "self", plan, wanted),
-            forward_cross_attn_layer=_wrap_layer(cls.forward_cross_attn_layer.__get__(model), "cross", plan, wanted),
-            get_attention_interface=lambda: attention,
-        ):
-            yield
+        sdpa_host = host_attention(model) == "sdpa"
+        attention = recording_sdpa_attention(on_qk) if sdpa_host else recording_eager_attention(model, on_probs)
+        host = model.__dict__.pop("get_attention_interface") if sdpa_host else None
+        try:
+            with patched_attributes(
+                model, "SmolVLA attention capture",
+                forward_attn_layer=_wrap_layer(cls.forward_attn_layer.__get__(model), "self", plan, wanted),
+                forward_cross_attn_layer=_wrap_layer(cls.forward_cross_attn_layer.__get__(model), "cross", plan,
+                                                     wanted),
+                get_attention_interface=lambda: attention,
+            ):
+                yield
+        finally:
+            if host is not None:
+                model.__dict__["get_attention_interface"] = host
 
     return install
 

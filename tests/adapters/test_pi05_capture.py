@@ -15,14 +15,15 @@ from vla_fixtures import image_columns, masks_of, one_thread, raw_batch, referen
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp_adapters.pi05.adapter import PI05Adapter
+from afp_adapters.pi05.capture import host_attention
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @functools.lru_cache(maxsize=None)
-def _setup(**overrides) -> tuple[PI05Adapter, torch.nn.Module, dict, dict]:
+def _setup(attention: str = "sdpa", **overrides) -> tuple[PI05Adapter, torch.nn.Module, dict, dict]:
     torch.manual_seed(0)
-    adapter = PI05Adapter()
+    adapter = PI05Adapter(attention=attention)
     policy = adapter.build_policy(toy_meta(), {"tiny": True, **overrides})
     policy.train()
     raw = raw_batch(adapter, policy)
@@ -35,7 +36,8 @@ def _reference_abar(policy: torch.nn.Module, batch: dict) -> tuple[torch.Tensor,
 
     def recording(module, q, k, v, mask, scaling, dropout=0.0, **kw):
         out, w = original(module, q, k, v, mask, scaling, dropout=dropout, **kw)
-        calls.append((q.detach(), k.detach(), mask.detach(), scaling, w.detach()))
+        calls.append((q.detach(), k.detach(), v.detach(), mask.detach(), scaling, out.detach(),
+                      None if w is None else w.detach()))
         return out, w
 
     modeling_gemma.eager_attention_forward = recording
@@ -51,17 +53,22 @@ def _reference_abar(policy: torch.nn.Module, batch: dict) -> tuple[torch.Tensor,
     cols = image_columns(n_img, 2)
     assert len(calls) == len(pwe.paligemma.model.language_model.layers)
     per_layer, w_err = [], 0.0
-    for q, k, mask, scaling, w in calls:
+    for q, k, v, mask, scaling, out, w in calls:
         p = reference_probs(q, k, None, mask, scaling)
-        w_err = max(w_err, float((p - w.double()).abs().max()))
+        if w is not None:  # eager host: its own probabilities
+            w_err = max(w_err, float((p - w.double()).abs().max()))
+        v_full = v.double().repeat_interleave(q.shape[1] // v.shape[1], dim=1)
+        w_err = max(w_err, float(((p @ v_full).transpose(1, 2) - out.double()).abs().max()))
         per_layer.append(p[:, :, -chunk:][..., cols].mean(dim=(1, 2)))
     return torch.stack(per_layer).mean(0), loss.detach(), w_err
 
 
-def test_captured_abar_matches_reference_from_full_probabilities() -> None:
-    adapter, policy, _, batch = _setup()
+@pytest.mark.parametrize("attention", ["sdpa", "eager"])
+def test_captured_abar_matches_reference_from_full_probabilities(attention: str) -> None:
+    adapter, policy, _, batch = _setup(attention)
+    assert host_attention(policy) == attention
     ref, ref_loss, w_err = _reference_abar(policy, batch)
-    assert w_err < 1e-5, f"gemma's returned weights are not the softmax of q k^T ({w_err})"
+    assert w_err < 1e-5, f"the host's attention is not softmax(q k^T + mask) v ({w_err})"
     torch.manual_seed(1)
     out = adapter.forward(policy, batch)
     diff = float((out.attention.detach().double() - ref).abs().max())
@@ -115,8 +122,8 @@ def test_trainable_parameters_follow_the_policy_flags() -> None:
     assert PI05Adapter(layers=[1]).counted_layers(frozen) == [1]
 
 
-def test_capture_saves_no_extra_tensors_for_backward() -> None:
-    adapter, policy, _, batch = _setup()
+def test_eager_capture_saves_no_extra_tensors_for_backward() -> None:
+    adapter, policy, _, batch = _setup("eager")
 
     def saved(capture: bool) -> tuple[int, int]:
         seen = [0, 0]

@@ -14,15 +14,22 @@ from vla_fixtures import image_columns, masks_of, one_thread, raw_batch, referen
 
 from afp.grounding import afp_loss, pool_mask_to_grid
 from afp_adapters.smolvla.adapter import SmolVLAAdapter
-from afp_adapters.smolvla.capture import PATCHED, recording_eager_attention
+from afp_adapters.smolvla.capture import (
+    PATCHED,
+    SdpaInterface,
+    host_attention,
+    recording_eager_attention,
+    sdpa_attention,
+    use_sdpa,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @functools.lru_cache(maxsize=None)
-def _setup(train_expert_only: bool = True) -> tuple[SmolVLAAdapter, torch.nn.Module, dict]:
+def _setup(train_expert_only: bool = True, attention: str = "sdpa") -> tuple[SmolVLAAdapter, torch.nn.Module, dict]:
     torch.manual_seed(0)
-    adapter = SmolVLAAdapter()
+    adapter = SmolVLAAdapter(attention=attention)
     policy = adapter.build_policy(toy_meta(), {"tiny": True, "train_expert_only": train_expert_only})
     policy.train()
     raw = raw_batch(adapter, policy)
@@ -30,9 +37,11 @@ def _setup(train_expert_only: bool = True) -> tuple[SmolVLAAdapter, torch.nn.Mod
 
 
 def _reference_abar(policy: torch.nn.Module, batch: dict) -> tuple[torch.Tensor, torch.Tensor, float]:
-    """a-bar from the model's full attention probabilities, recorded around the *original* eager function."""
+    """a-bar from the model's full attention probabilities, recorded around the host's own attention function
+    (lerobot's eager one, or afp's SDPA one)."""
     model = policy.model.vlm_with_expert
-    original = type(model).eager_attention_forward.__get__(model)
+    original = model.get_attention_interface()
+    host = model.__dict__.pop("get_attention_interface", None)
     calls: list[tuple] = []
 
     def recording(mask, bs, hd, q, k, v):
@@ -46,6 +55,8 @@ def _reference_abar(policy: torch.nn.Module, batch: dict) -> tuple[torch.Tensor,
         loss, _ = policy.forward(dict(batch))
     finally:
         del model.get_attention_interface
+        if host is not None:
+            model.get_attention_interface = host
     cfg = policy.config
     chunk, every = cfg.chunk_size, cfg.self_attn_every_n_layers
     head_dim = model.vlm.config.text_config.head_dim
@@ -73,8 +84,10 @@ def _reference_abar(policy: torch.nn.Module, batch: dict) -> tuple[torch.Tensor,
     return torch.stack(per_layer).mean(0), loss.detach(), out_err
 
 
-def test_captured_abar_matches_reference_from_full_probabilities() -> None:
-    adapter, policy, batch = _setup()
+@pytest.mark.parametrize("attention", ["sdpa", "eager"])
+def test_captured_abar_matches_reference_from_full_probabilities(attention: str) -> None:
+    adapter, policy, batch = _setup(attention=attention)
+    assert host_attention(policy.model.vlm_with_expert) == attention
     ref, ref_loss, out_err = _reference_abar(policy, batch)
     assert out_err < 1e-5, f"reference probabilities do not reproduce the model's attention output ({out_err})"
     torch.manual_seed(1)
@@ -99,19 +112,29 @@ def test_recording_attention_is_the_eager_function() -> None:
     assert torch.equal(got, want) and len(seen) == 1 and seen[0].shape == (2, 4, 11, 11)
 
 
-def test_nested_capture_is_refused_and_the_patches_go_on_exit() -> None:
-    adapter, policy, batch = _setup()
+@pytest.mark.parametrize("attention", ["sdpa", "eager"])
+def test_nested_capture_is_refused_and_the_patches_go_on_exit(attention: str) -> None:
+    adapter, policy, batch = _setup(attention=attention)
     model = policy.model.vlm_with_expert
+    host = model.__dict__.get("get_attention_interface")
     with adapter.attention_capture(policy, batch):
         assert all(name in model.__dict__ for name in PATCHED)
         with pytest.raises(RuntimeError, match="already active"):
             adapter.attention_capture(policy, batch).__enter__()
-    assert not any(name in model.__dict__ for name in PATCHED)
-    assert model.get_attention_interface() == model.eager_attention_forward
+        with pytest.raises(RuntimeError, match="patched already"):
+            use_sdpa(policy)
+    if attention == "eager":
+        assert not any(name in model.__dict__ for name in PATCHED)
+        assert model.get_attention_interface() == model.eager_attention_forward
+    else:  # the host's SDPA attribute is back, the same object; nothing else is left
+        assert model.__dict__.get("get_attention_interface") is host and isinstance(host, SdpaInterface)
+        assert not any(name in model.__dict__ for name in PATCHED[:2])
+        assert model.get_attention_interface() is sdpa_attention
 
 
-def test_reference_mode_agrees_with_the_fast_reduction() -> None:
-    adapter, policy, batch = _setup()
+@pytest.mark.parametrize("attention", ["sdpa", "eager"])
+def test_reference_mode_agrees_with_the_fast_reduction(attention: str) -> None:
+    adapter, policy, batch = _setup(attention=attention)
     torch.manual_seed(1)
     with adapter.attention_capture(policy, batch, reference=True) as rec:
         policy.forward(dict(batch))
@@ -166,10 +189,21 @@ def _saved_bytes(fn) -> tuple[int, int]:
     return seen[0], seen[1]
 
 
-def test_capture_saves_no_extra_tensors_for_backward() -> None:
-    adapter, policy, batch = _setup()
+def test_eager_capture_saves_no_extra_tensors_for_backward() -> None:
+    adapter, policy, batch = _setup(attention="eager")
     torch.manual_seed(2)
     plain = _saved_bytes(lambda: adapter.forward(policy, batch, capture=False))
     torch.manual_seed(2)
     captured = _saved_bytes(lambda: adapter.forward(policy, batch, capture=True))
     assert captured == plain, f"capture changed what autograd keeps alive: {plain} -> {captured}"
+
+
+def test_sdpa_capture_memory_within_target_on_the_sdpa_host() -> None:
+    """Issue 17's target, on the tiny build: what autograd saves with capture <= 1.2x the SDPA host without it
+    (each saved tensor counted at its size; benchmarks/probe_memory.py --adapters counts storages once)."""
+    adapter, policy, batch = _setup(attention="sdpa")
+    torch.manual_seed(2)
+    plain = _saved_bytes(lambda: adapter.forward(policy, batch, capture=False))
+    torch.manual_seed(2)
+    captured = _saved_bytes(lambda: adapter.forward(policy, batch, capture=True))
+    assert captured[1] <= 1.2 * plain[1], f"{captured[1] / plain[1]:.3f}x"
