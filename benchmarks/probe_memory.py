@@ -20,6 +20,16 @@ an expanded identity once per column chunk), (2) peak resident memory above the 
 the run (``ru_maxrss``). Printed with the ratio eager / probe.
 
     python benchmarks/probe_memory.py [--length 600 --batch 2 --heads 8 --dim 64 --layers 12 --rows 16 --cols 512]
+
+``--adapters smolvla,pi05,openvla,fastwam,motus`` measures the real adapters instead (issue 17's "capture memory
+on top of fused attention", one run per adapter, each in a fresh subprocess): the offline tiny build of each
+(built by the adapter, so SmolVLA and pi0.5 run their host attention on SDPA, as the adapters do by default),
+one training forward + backward of the action loss without capture (direct) and of ``L_act + L_afp`` with the
+capture (which reads the rows through SDPA, ``kernel="sdpa"``), the bytes autograd saves for backward (each
+storage once) and their ratio; for SmolVLA and pi0.5 also with the host on lerobot's eager attention (capture
+reading eager probabilities), for comparison. Peak RSS is not measured there (both modes share a process).
+
+    python benchmarks/probe_memory.py --adapters smolvla,pi05,openvla,fastwam,motus [--batch-size 8 --size 64]
 """
 
 from __future__ import annotations
@@ -98,6 +108,76 @@ def _run(method: str, args: dict, queue: "mp.Queue") -> None:
                "abar_sum": float(abar.detach().sum())})
 
 
+TINY_ADAPTERS = ("smolvla", "pi05", "openvla", "fastwam", "motus")
+HOST_OPTION = ("smolvla", "pi05")  # adapters with the attention= host option (lerobot's eager vs afp's SDPA)
+
+
+def _adapter_run(name: str, attention: str | None, args: dict, queue: "mp.Queue") -> None:
+    """Saved-for-backward bytes of direct vs captured training passes of one adapter's tiny build."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    import tempfile
+
+    from torch.utils.data import default_collate
+
+    import afp
+    from afp.data import MaskedLeRobotDataset, load_metadata
+    from afp.mask_store import mask_feature_key
+    from afp.toydata import ToySpec, build_toy_dataset
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        root = build_toy_dataset(Path(tmp) / "toy", ToySpec(episodes=2, frames=args["batch_size"], size=args["size"]))
+        adapter = afp.get_adapter(name, **({} if attention is None else {"attention": attention}))
+        meta = load_metadata(str(root))
+        policy = adapter.build_policy(meta, {"tiny": True}).train()
+        ds = MaskedLeRobotDataset(str(root), cameras=adapter.camera_keys(policy),
+                                  delta_timestamps=adapter.delta_timestamps(policy, meta))
+        raw = default_collate([ds[i] for i in range(args["batch_size"])])
+    masks = {c: raw[mask_feature_key(c)] for c in adapter.camera_keys(policy)}
+    batch = adapter.preprocess(policy, raw)
+    host = adapter.describe(policy).extra.get("host_attention", "sdpa")
+    res = {"adapter": name, "host_attention": host}
+    for mode in ("direct", "capture"):
+        saved: dict[int, int] = {}
+
+        def pack(t: torch.Tensor) -> torch.Tensor:
+            st = t.untyped_storage()
+            saved[st.data_ptr()] = max(saved.get(st.data_ptr(), 0), st.nbytes())
+            return t
+
+        torch.manual_seed(1)
+        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+            out = adapter.forward(policy, batch, capture=mode == "capture")
+            loss = out.action_loss
+            if mode == "capture":
+                loss = loss + afp.afp_loss(out.attention, afp.pool_mask_to_grid(masks, out.grid)).loss
+        loss.backward()
+        policy.zero_grad(set_to_none=True)
+        res[mode] = sum(saved.values())
+    res["ratio"] = res["capture"] / res["direct"]
+    queue.put(res)
+
+
+def measure_adapters(names: list[str], args: dict) -> list[dict]:
+    ctx = mp.get_context("spawn")
+    results = []
+    for name in names:
+        for attention in ((None, "eager") if name in HOST_OPTION else (None,)):
+            q: mp.Queue = ctx.Queue()
+            p = ctx.Process(target=_adapter_run, args=(name, attention, args, q))
+            p.start()
+            p.join()
+            if p.exitcode != 0:
+                raise RuntimeError(f"the {name} measurement failed (exit code {p.exitcode}); see its traceback above")
+            r = q.get()
+            results.append(r)
+            print(f"  {name:8s} host {r['host_attention']:5s}  saved for backward: direct {r['direct'] / 2**20:8.2f} MiB"
+                  f"   with capture {r['capture'] / 2**20:8.2f} MiB   -> {r['ratio']:.3f}x"
+                  f"{'   (target <= 1.2x)' if r['host_attention'] == 'sdpa' else ''}", flush=True)
+    return results
+
+
 def measure(method: str, args: dict) -> dict:
     ctx = mp.get_context("spawn")
     q: mp.Queue = ctx.Queue()
@@ -119,8 +199,23 @@ def main() -> None:
     ap.add_argument("--rows", type=int, default=16)
     ap.add_argument("--cols", type=int, default=512)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--adapters", default="", help=f"comma-separated adapters (of {','.join(TINY_ADAPTERS)}): measure "
+                    "their tiny builds instead of the synthetic layers")
+    ap.add_argument("--batch-size", type=int, default=8, help="--adapters: batch size")
+    ap.add_argument("--size", type=int, default=64, help="--adapters: image size (px)")
     args = vars(ap.parse_args())
     out_path = args.pop("json")
+    names = [n for n in args.pop("adapters").split(",") if n]
+    if names:
+        bad = sorted(set(names) - set(TINY_ADAPTERS))
+        if bad:
+            ap.error(f"unknown adapters {bad}; choose from {TINY_ADAPTERS}")
+        print(f"capture memory on top of the host, tiny builds, batch {args['batch_size']}, {args['size']} px, "
+              "CPU, 1 thread, forward + backward (saved-for-backward bytes, each storage once)")
+        results = measure_adapters(names, {"batch_size": args["batch_size"], "size": args["size"]})
+        if out_path:
+            out_path.write_text(json.dumps({"args": args, "adapters": results}, indent=2))
+        return
     if args["cols"] + 1 > args["length"] - args["rows"]:
         ap.error("--cols must fit before the query rows (cols + 1 <= length - rows)")
     methods = ("none", "eager", "probe", "sdpa", "sdpa_add")

@@ -2,10 +2,13 @@
 
 Every MoT layer runs one joint attention over ``[video tokens | action tokens]`` through
 ``_mixed_attention(q_cat, k_cat, v_cat, attention_mask)``, with q/k already rotated and a boolean MoT
-mask (action rows see the first latent frame and all action tokens). During capture each counted
-layer's ``_mixed_attention`` is shadowed by an *instance* attribute (:func:`afp.kit.patched_attributes`)
-that hands the same q, k and mask to :meth:`afp.kit.AttentionRecord.add_qk` for the action rows, then
-calls the original; on exit the attribute is deleted, so the class is never patched.
+mask (action rows see the first latent frame and all action tokens), through
+``scaled_dot_product_attention`` (``fastwam_masked_attention``, in float32 when ``fp32_attention``). During
+capture each counted layer's ``_mixed_attention`` is shadowed by an *instance* attribute
+(:func:`afp.kit.patched_attributes`) that hands the same q, k (in the dtype the host's attention uses) and mask
+to :meth:`afp.kit.AttentionRecord.add_qk` for the action rows with ``kernel="sdpa"`` (the host's own kind of
+kernel: the values trick), then calls the original; on exit the attribute is deleted, so the class is never
+patched.
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ def mixed_attention(layers: Sequence[tuple[int, nn.Module]], rows: torch.Tensor
         total = int(rows[-1]) + 1
         with contextlib.ExitStack() as stack:
             for idx, layer in layers:
-                wrapper = _recording(layer._mixed_attention, int(layer.num_heads), idx, rec, rows, total)
+                fp32 = bool(getattr(layer, "fp32_attention", False))
+                wrapper = _recording(layer._mixed_attention, int(layer.num_heads), idx, rec, rows, total, fp32)
                 stack.enter_context(patched_attributes(layer, "afp attention capture", _mixed_attention=wrapper))
             yield
 
@@ -36,15 +40,16 @@ def mixed_attention(layers: Sequence[tuple[int, nn.Module]], rows: torch.Tensor
 
 
 def _recording(inner: Callable[..., torch.Tensor], heads: int, idx: int, rec: AttentionRecord, rows: torch.Tensor,
-               total: int) -> Callable[..., torch.Tensor]:
+               total: int, fp32: bool) -> Callable[..., torch.Tensor]:
     def wrapper(q_cat: torch.Tensor, k_cat: torch.Tensor, v_cat: torch.Tensor, attention_mask: torch.Tensor
                 ) -> torch.Tensor:
         if q_cat.shape[1] == total:  # the joint [video | action] call (not the cached-inference paths)
             b, s, _ = q_cat.shape
-            q = q_cat.view(b, s, heads, -1).transpose(1, 2)
-            k = k_cat.view(b, k_cat.shape[1], heads, -1).transpose(1, 2)
+            dtype = torch.float32 if fp32 else v_cat.dtype  # what fastwam_masked_attention computes in
+            q = q_cat.view(b, s, heads, -1).transpose(1, 2).to(dtype)
+            k = k_cat.view(b, k_cat.shape[1], heads, -1).transpose(1, 2).to(dtype)
             with outside_checkpoint():  # FastWAM may checkpoint the mixed attention
-                rec.add_qk(q, k, rows.to(q.device), idx, mask=attention_mask.to(device=q.device))
+                rec.add_qk(q, k, rows.to(q.device), idx, mask=attention_mask.to(device=q.device), kernel="sdpa")
         return inner(q_cat=q_cat, k_cat=k_cat, v_cat=v_cat, attention_mask=attention_mask)
 
     return wrapper

@@ -8,7 +8,9 @@ all removed when the capture exits (also on error), nothing patched:
 - a pre-hook on ``self_attn`` keeps the call's arguments (action/understanding q/k, RoPE inputs, mask);
 - a hook on ``self_attn.norm_k`` keeps the normed video keys, the very tensor the attention uses;
 - a post-hook rotates those keys with the host module's own ``rope_apply`` and hands the action rows'
-  queries and all keys to :meth:`afp.kit.AttentionRecord.add_qk` (full-key softmax, image columns kept).
+  queries and all keys to :meth:`afp.kit.AttentionRecord.add_qk` with ``kernel="sdpa"`` (full-key softmax
+  through SDPA, the values trick; image columns kept). Motus's flash attention takes no arbitrary mask either,
+  so a fused kernel that does (SDPA: CPU flash, CUDA memory-efficient) reads the rows.
 
 ``attn_mask`` may be a tensor (SDPA conventions) or one of Motus's dict masks (``"extended_prefix_isolation"``,
 ``"extended_chunk_causal"``, which Motus runs as several flash-attention calls over index sets);
@@ -150,5 +152,5 @@ def _record(m: nn.Module, cache: dict[str, Any], rope: Callable[..., torch.Tenso
     rows = segment_rows.to(aq.device)
     q = aq.transpose(1, 2)[:, :, rows].to(k.dtype)  # the action tokens' queries, [B, n, R, d]
     mask = mask_rows(cache.get("attn_mask"), rows + s, k.shape[2])
-    rec.add_qk(q, k, rows + s, idx, mask=mask, rows_already_selected=True)
+    rec.add_qk(q, k, rows + s, idx, mask=mask, rows_already_selected=True, kernel="sdpa")
     cache.clear()

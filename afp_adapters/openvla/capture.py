@@ -4,8 +4,9 @@ The host runs fused (SDPA) attention and never materialises probabilities, so fo
 counted layer's ``q_proj``/``k_proj`` keep the query rows that predict an action token and all keys; a
 pre-hook on the attention module takes the layer's own rotary ``(cos, sin)``; when the module finishes, q and
 k are rotated with the host module's ``rotate_half`` and handed to :meth:`afp.kit.AttentionRecord.add_qk`
-with the causal mask of those rows (padded keys masked). Only the selected rows are recomputed, with
-gradients; ``reference=True`` also keeps the kit's float64 reference from the same q and k.
+with the causal mask of those rows (padded keys masked) and ``kernel="sdpa"``: the rows are read through
+SDPA, the host's own kind of kernel (the values trick), with gradients; ``reference=True`` also keeps the
+kit's float64 reference from the same q and k.
 Calls made while a gradient-checkpointing backward recomputes a layer are skipped.
 """
 
@@ -108,7 +109,7 @@ def _hook_one(stack: contextlib.ExitStack, rec: AttentionRecord, layer_id: int, 
             k = apply_rotary(attn, k, cos.to(k.dtype), sin.to(k.dtype))
             mask = causal_row_mask(rows, k.shape[2], key_padding)
             rec.add_qk(q, k, rows, layer_id, mask=mask, scale=getattr(attn, "scaling", None),
-                       rows_already_selected=True)
+                       rows_already_selected=True, kernel="sdpa")
 
     stack.enter_context(forward_hooks([attn.q_proj], on_q))
     stack.enter_context(forward_hooks([attn.k_proj], on_k))

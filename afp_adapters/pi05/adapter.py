@@ -34,11 +34,11 @@ from afp.kit import (
     AttentionRecord,
     ImageFit,
     TokenGrid,
+    UserError,
     ViewGrid,
     recording,
     unwrap_policy,
 )
-from afp.kit import UserError
 from afp.kit.lerobot import LeRobotAdapter, config_flags
 from afp.kit.paligemma import centred_resolution_fit, siglip_tokens_per_side, trained_joint_layers
 from afp_adapters.pi05.capture import host_attention, pi05_recorder, use_sdpa

@@ -37,12 +37,12 @@ from afp.kit import (
     AttentionRecord,
     ImageFit,
     TokenGrid,
+    UserError,
     ViewGrid,
     recording,
     requires_grad_any,
     unwrap_policy,
 )
-from afp.kit import UserError
 from afp.kit.lerobot import LeRobotAdapter, config_flags
 from afp_adapters.smolvla.capture import (
     expert_layers,
