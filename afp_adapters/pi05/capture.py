@@ -62,7 +62,9 @@ def gemma_sdpa_attention(module: nn.Module, query: torch.Tensor, key: torch.Tens
 
     pi0.5's mask is additive (0 / about ``-2.4e38``), which every SDPA backend takes except CUDA flash, so a
     CUDA host gets the memory-efficient kernel; a row with no allowed key is uniform, as in eager.
-    Grouped-query attention without copying keys (``enable_gqa``).
+    Grouped-query attention without copying keys (``enable_gqa``). Equal to the eager function to float
+    rounding, values and gradients (tested; as in eager, a row with no allowed key passes its gradient into q
+    and k through the additive mask).
     """
     mask = attention_mask
     if mask is not None:

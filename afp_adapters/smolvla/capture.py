@@ -109,7 +109,9 @@ def sdpa_attention(attention_mask: torch.Tensor, batch_size: int, head_dim: int,
     becomes the additive ``0 / finfo.min`` mask the eager function's ``torch.where`` stands for, so a query
     row with no allowed key is uniform over all keys there too (a boolean mask would give NaN or zeros), and
     CUDA gets the memory-efficient kernel (its flash kernel takes no arbitrary mask). Grouped-query attention
-    without copying keys (``enable_gqa``). Equal to the eager function to float rounding (tested).
+    without copying keys (``enable_gqa``). Equal to the eager function to float rounding (tested), values and
+    gradients, except the gradient into q and k through a row with no allowed key (a padded token: eager's
+    ``torch.where`` passes none, the additive mask does); nothing reads those rows, so training is the same.
     """
     dtype = value_states.dtype
     q = query_states.to(dtype).transpose(1, 2)
