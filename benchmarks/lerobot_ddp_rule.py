@@ -253,7 +253,7 @@ def check_lerobot_train(args: argparse.Namespace) -> int:
     print(f"global batch: projected {info_glob['afp_projected']:.0f}, c_act {info_glob['afp_c_act']:.4f}")
     print(f"run's update vs mean of per-rank PCGrad: relative difference "
           f"{float((moved - want_ddp).norm() / want_ddp.norm()):.2e}")
-    print(f"run's update vs global-batch PCGrad (afp finetune's rule): relative difference "
+    print(f"run's update vs global-batch PCGrad (one process on all the frames): relative difference "
           f"{float((moved - want_glob).norm() / want_glob.norm()):.2e}")
     return 0
 
