@@ -163,6 +163,34 @@ def run_step(adapter, policy, raw, params, mode: str, lam: float, schedule=None,
     return exact
 
 
+def linear_rows(adapter, policy, raw, params) -> None:
+    """The per-layer Gramian route's floor, from one forward: for each ``nn.Linear`` call on a trainable weight,
+    the rows N (batch x tokens) and its width. ``<g1, g2> = sum((X X^T) * (d1 d2^T))`` from the inputs X and the
+    two losses' output gradients d1, d2 costs about ``N^2 (in + 4 out)`` (X X^T and the 2N x 2N product of the
+    stacked output gradients) and then ONE weight-gradient matmul (``(c1 d1 + c2 d2)^T X``) instead of two
+    (``2 N in out``): a call saves time only where ``N (in + 4 out) < in out``. Prints those calls and the share
+    of one pass's Linear weight-gradient FLOPs the route could save."""
+    ids = {id(p) for _, p in params}
+    rows: list[tuple[int, int, int]] = []
+    hooks = [m.register_forward_hook(lambda mod, inp, out: rows.append(
+        (inp[0].numel() // mod.in_features, mod.in_features, mod.out_features)))
+        for m in policy.modules() if isinstance(m, torch.nn.Linear) and id(m.weight) in ids]
+    try:
+        with torch.no_grad():
+            adapter.forward(policy, adapter.preprocess(policy, raw), capture=True)
+    finally:
+        for h in hooks:
+            h.remove()
+    total = sum(n * i * o for n, i, o in rows)
+    eligible = [(n, i, o) for n, i, o in rows if n * (i + 4 * o) < i * o]
+    saved = sum(n * i * o - n * n * (i + 4 * o) for n, i, o in eligible)
+    in_linear = sum(i * o for _, i, o in rows) / sum(p.numel() for _, p in params)
+    print(f"linear rows: {len(rows)} nn.Linear calls on trainable weights ({in_linear:.0%} of the trainable "
+          f"parameters, counted once per call); N range {min((r[0] for r in rows), default=0)}-"
+          f"{max((r[0] for r in rows), default=0)}; calls where the per-layer Gramian is cheaper: {len(eligible)}, "
+          f"saving {saved / max(1, total):.1%} of one pass's Linear weight-gradient FLOPs")
+
+
 def compare_training(adapter, policy, samples: list, args: argparse.Namespace) -> None:
     """Exact PCGrad vs PCGradSchedule(every=K) over the same N steps: final losses and projection rates."""
     initial = {k: v.detach().clone() for k, v in policy.state_dict().items()}
@@ -234,6 +262,8 @@ def main() -> None:
                          "the K-step option, on the same batches; prints both runs' losses and projection rates")
     ap.add_argument("--compare-every", default="", metavar="K1,K2",
                     help="with --train: the K values compared against exact PCGrad (default: --every)")
+    ap.add_argument("--linear-rows", action="store_true",
+                    help="instead of timing: where the per-layer (activation x output-gradient) Gramian would pay")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
                     help="print torch.profiler's top N operators of one PCGrad step")
     ap.add_argument("--threads", type=int, default=1,
@@ -256,6 +286,8 @@ def main() -> None:
     if args.train:
         return compare_training(adapter, policy, ds, args)
     params = adapter.trainable_parameters(policy)
+    if args.linear_rows:
+        return linear_rows(adapter, policy, raw, params)
     modes = ["direct", "weighted", "pcgrad", "batched", "kstep"] + (["pcgrad_phases"] if args.phases else [])
     schedule = PCGradSchedule(every=args.every)
     times: dict[str, list[float]] = {m: [] for m in modes}
