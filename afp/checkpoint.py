@@ -291,6 +291,8 @@ def load_checkpoint(
     only under the world size that wrote it.
     """
     state = json.loads((path / "state.json").read_text()) if verified else verify_checkpoint(path)
+    if state.get("strategy", "replicated") != "replicated":  # afp.fsdp writes "fsdp" (sharded state in dcp/)
+        raise CheckpointError(f"checkpoint {path} holds {state['strategy']}-sharded state: resume with --set fsdp=true")
     saved_world = int(state.get("world_size", 1))
     if saved_world != world_size:
         raise CheckpointError(

@@ -85,6 +85,7 @@ class FinetuneConfig(_Strict):
     save_every: int = Field(500, gt=0)
     keep_checkpoints: int = Field(2, gt=0)
     rank_trace: bool = Field(False, description="each process writes ranks/rank<R>.jsonl: its sample indices and projection decision per step")
+    fsdp: bool = Field(False, description="under torchrun: shard parameters, gradients and optimiser state with FSDP2 (fully_shard); see docs/distributed.md")
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     afp: AFPConfig = Field(default_factory=AFPConfig)

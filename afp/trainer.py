@@ -192,6 +192,10 @@ def finetune(
     checkpoints (with every rank's RNG state) and the policy. See docs/distributed.md.
     """
     ctx = init_distributed(cfg.device)
+    if cfg.fsdp:
+        from afp.fsdp import check_launch
+
+        check_launch(ctx.world)
     try:
         return _finetune(cfg, ctx, resume=resume, progress=progress, log=log, stop_after=stop_after)
     finally:
@@ -236,6 +240,11 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                 dist.broadcast(p.data, src=0)
         # Training randomness (dropout, noise) per rank: the same streams on every rank would correlate them.
         seed_everything(cfg.seed + 7919 * ctx.rank + 1)
+    if cfg.fsdp:  # shards in place: from here on `named` holds the sharded (DTensor) parameters
+        from afp import fsdp
+
+        named = fsdp.shard_policy(adapter, policy, named, device, ctx.world)
+        params = [p for _, p in named]
     fp = fingerprint(cfg.adapter, named)
     optimizer = make_optimizer(params, cfg)
     scheduler = make_scheduler(optimizer, cfg)
@@ -257,8 +266,12 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         ckpt = latest_checkpoint(out, warn=lambda m: log(f"warning: {m}"))
         if ckpt is None:
             raise CheckpointError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
-                                verified=True, rank=ctx.rank, world_size=ctx.world)
+        if cfg.fsdp:
+            state = fsdp.load_checkpoint(ckpt, policy=policy, named=named, optimizer=optimizer, scheduler=scheduler,
+                                         fp=fp, rank=ctx.rank, world=ctx.world, verified=True)
+        else:
+            state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
+                                    verified=True, rank=ctx.rank, world_size=ctx.world)
         _check_resume_config(state.config, cfg)
         start = state.step
         projections_total = int(state.extra.get("projections", 0))
@@ -300,6 +313,11 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
 
     def checkpoint(step: int) -> None:
         # Collective under torchrun: every rank hands its RNG state to rank 0, which alone writes.
+        if cfg.fsdp:  # every rank writes its shards too
+            fsdp.save_checkpoint(out, step=step, policy=policy, named=named, optimizer=optimizer, scheduler=scheduler,
+                                 config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
+                                 keep=cfg.keep_checkpoints, rank=ctx.rank, world=ctx.world)
+            return
         states = [rng_state()]
         if ctx.active:
             gathered: list[Any] = [None] * ctx.world
@@ -343,7 +361,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                         raise
                     break  # a terminal's Ctrl-C also reaches loader workers; the state after `step` is intact
                 t0 = time.perf_counter()
-                stats, agreed_stop = _train_step(adapter, policy, item["micro"], item["indices"], cameras, cfg, named, params, optimizer,
+                stats, agreed_stop = (fsdp.train_step if cfg.fsdp else _train_step)(adapter, policy, item["micro"], item["indices"], cameras, cfg, named, params, optimizer,
                                                  scheduler, step, device, ctx, stop)
                 stats["step_time"] = time.perf_counter() - t0
                 result.projections += int(stats.get("projected", 0) or 0)
@@ -388,6 +406,9 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                                                                          if agreed_stop else "")
         log(f"stopped{why} at step {step}; checkpoint saved. Resume with: afp finetune --resume --output-dir {out} ...")
         return result
+    if cfg.fsdp:  # collective: the full weights gathered into a plain build on rank 0
+        policy = fsdp.full_policy(policy, lambda: (adapter.load_policy(cfg.pretrained, meta, **options) if cfg.pretrained
+                                                   else adapter.build_policy(meta, options)), ctx.rank)
     if not ctx.main:
         return result
     policy.eval()
