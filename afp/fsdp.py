@@ -125,8 +125,7 @@ def shard_policy(adapter: Any, policy: nn.Module, named: list[tuple[str, nn.Para
         if isinstance(m, FSDPModule):
             m.set_gradient_divide_factor(1.0)
             m.set_force_sum_reduction_for_comms(True)  # a SUM reduce-scatter: gloo has no AVG/premul-sum
-    if not isinstance(type(policy).forward, property):
-        register_fsdp_forward_method(policy, "forward")
+    register_fsdp_forward_method(policy, "forward")
     now = dict(policy.named_parameters())
     return [(label, now[k]) for (label, _), k in zip(named, keys)]
 

@@ -109,6 +109,7 @@ def test_fsdp_equals_one_process_and_resumes_from_a_sharded_checkpoint(toy_datas
     assert {r["projected"] for r in ref} == {0.0, 1.0}  # both decisions occur, so both are compared
 
 
+@pytest.mark.slow  # the second FSDP launch: deselect with -m "not slow" where the test budget is tight
 def test_fsdp_weighted_with_grad_accum_equals_one_process(toy_dataset, tmp_path):
     """Weighted mode, grad_accum=2 (two sharded backward passes per micro-batch, normalised at the end)."""
     sets = ["policy.dropout=0", "save_every=3", "afp.mode=weighted", "grad_accum=2"]
