@@ -5,12 +5,16 @@ Both runs are the real CLI under ``torchrun --standalone --nproc-per-node 2`` (g
 (``afp.mode=pcgrad``) unless ``--mode`` says otherwise. The step time is the trainer's own
 ``step_time`` (forward + backward passes + communication + optimiser step, loader excluded), averaged
 over the steps after ``--warmup``; the runs alternate ``--repeats`` times so machine-load drifts hit both.
-The two runs' final policies are also compared (they should agree to float tolerance).
+The two runs' final policies are also compared (plain SGD, so they should agree to float tolerance).
 
     OMP_NUM_THREADS=1 python benchmarks/fsdp_step.py --steps 8 --repeats 2
     python benchmarks/fsdp_step.py --device cuda --dim-model 512 --steps 20   # one GPU per process
 
-Measured: see docs/distributed.md ("FSDP2: what it costs").
+Measured 2026-12-23 on this project's 2-core CPU VM (no GPU), shared with other jobs (load average 20-24,
+so the absolute times are inflated and noisy), defaults (tiny ACT dim_model=64, 2+2 layers, global batch 4,
+PCGrad): ``--steps 6 --warmup 2 --repeats 1``: replicated 4.43 s/step, FSDP 6.93 s/step, **1.57x**, final
+weights within 1.3e-7. An earlier run with AdamW (8 timed steps) gave 1.35x (4.99 vs 6.76 s). See
+docs/distributed.md ("FSDP2: what it costs").
 """
 
 from __future__ import annotations
@@ -32,7 +36,10 @@ def run(dataset: Path, out: Path, args: argparse.Namespace, fsdp: bool) -> list[
     sets = [f"policy.dim_model={args.dim_model}", "policy.n_heads=4", f"policy.dim_feedforward={2 * args.dim_model}",
             "policy.n_encoder_layers=2", "policy.n_decoder_layers=2", "policy.chunk_size=1", "policy.n_action_steps=1",
             "policy.dropout=0", f"afp.mode={args.mode}", "afp.lam=1", "log_every=1", f"save_every={args.steps}",
-            f"fsdp={'true' if fsdp else 'false'}"]
+            f"fsdp={'true' if fsdp else 'false'}",
+            # SGD as in the tests: its update is linear in the gradient, so the weight comparison below shows
+            # rounding (Adam's first steps move near-zero-gradient entries by about +-lr whatever their sign noise).
+            "optim.name=sgd", "optim.momentum=0", "optim.lr=0.01", "optim.weight_decay=0"]
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "afp.cli.main",
            "finetune", "--adapter", "act", "--dataset", str(dataset), "-o", str(out), "--steps", str(args.steps),
            "--batch-size", str(args.batch_size), "--device", args.device, "--no-progress",
