@@ -91,6 +91,7 @@ class FinetuneConfig(_Strict):
     save_every: int = Field(500, gt=0)
     keep_checkpoints: int = Field(2, gt=0)
     rank_trace: bool = Field(False, description="each process writes ranks/rank<R>.jsonl: its sample indices and projection decision per step")
+    fsdp: bool = Field(False, description="under torchrun: shard parameters, gradients and optimiser state with FSDP2 (fully_shard); see docs/distributed.md")
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     afp: AFPConfig = Field(default_factory=AFPConfig)
@@ -110,6 +111,9 @@ class FinetuneConfig(_Strict):
         if self.afp.pcgrad_every > 1 and self.grad_accum > 1:
             raise ValueError("afp.pcgrad_every > 1 does not combine with grad_accum > 1 (the weighted steps would "
                              "still need both gradients accumulated); set one of them to 1")
+        if self.afp.pcgrad_every > 1 and self.fsdp:
+            raise ValueError("afp.pcgrad_every > 1 is not implemented under fsdp=true (FSDP takes exact PCGrad "
+                             "every step); set afp.pcgrad_every=1")
         return self
 
     def to_yaml(self) -> str:
