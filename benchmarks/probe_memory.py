@@ -26,7 +26,8 @@ on top of fused attention", one run per adapter, each in a fresh subprocess): th
 (built by the adapter, so SmolVLA and pi0.5 run their host attention on SDPA, as the adapters do by default),
 one training forward + backward of the action loss without capture (direct) and of ``L_act + L_afp`` with the
 capture (which reads the rows through SDPA, ``kernel="sdpa"``), the bytes autograd saves for backward (each
-storage once) and their ratio; for SmolVLA and pi0.5 also with the host on lerobot's eager attention (capture
+storage once, read from the autograd graph right before backward: the peak of what it holds) and their ratio;
+for SmolVLA and pi0.5 also with the host on lerobot's eager attention (capture
 reading eager probabilities), for comparison. Peak RSS is not measured there (both modes share a process).
 
     python benchmarks/probe_memory.py --adapters smolvla,pi05,openvla,fastwam,motus [--batch-size 8 --size 64]
@@ -139,24 +140,54 @@ def _adapter_run(name: str, attention: str | None, args: dict, queue: "mp.Queue"
     host = adapter.describe(policy).extra.get("host_attention", "sdpa")
     res = {"adapter": name, "host_attention": host}
     for mode in ("direct", "capture"):
-        saved: dict[int, int] = {}
-
-        def pack(t: torch.Tensor) -> torch.Tensor:
-            st = t.untyped_storage()
-            saved[st.data_ptr()] = max(saved.get(st.data_ptr(), 0), st.nbytes())
-            return t
-
         torch.manual_seed(1)
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-            out = adapter.forward(policy, batch, capture=mode == "capture")
-            loss = out.action_loss
-            if mode == "capture":
-                loss = loss + afp.afp_loss(out.attention, afp.pool_mask_to_grid(masks, out.grid)).loss
+        out = adapter.forward(policy, batch, capture=mode == "capture")
+        loss = out.action_loss
+        if mode == "capture":
+            loss = loss + afp.afp_loss(out.attention, afp.pool_mask_to_grid(masks, out.grid)).loss
+        res[mode], res[f"{mode}_nodes"] = graph_saved_bytes(loss)
         loss.backward()
         policy.zero_grad(set_to_none=True)
-        res[mode] = sum(saved.values())
     res["ratio"] = res["capture"] / res["direct"]
     queue.put(res)
+
+
+def graph_saved_bytes(loss: torch.Tensor) -> tuple[int, int]:
+    """Bytes the autograd graph of ``loss`` holds for backward, each storage once: ``(bytes, graph nodes)``.
+
+    Read from the graph itself right before backward (every node's ``_saved_*`` tensors and custom Functions'
+    ``saved_tensors``), not from ``saved_tensors_hooks``: the captures run under ``outside_checkpoint()``, whose
+    own (identity) hooks would hide their tensors from an outer counting hook. Everything found is alive, so no
+    freed address is mistaken for a saved one. Non-reentrant checkpoint regions hold nothing until recomputed.
+    """
+    storages: dict[int, int] = {}
+    seen: set = set()
+    stack = [loss.grad_fn]
+
+    def add(v: object) -> None:
+        for t in (v if isinstance(v, (tuple, list)) else (v,)):
+            if isinstance(t, torch.Tensor):
+                st = t.untyped_storage()
+                storages[st.data_ptr()] = max(storages.get(st.data_ptr(), 0), st.nbytes())
+
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        for name in dir(node):
+            if name.startswith("_saved_"):
+                try:
+                    add(getattr(node, name))
+                except RuntimeError:  # freed already, or not a tensor-valued field
+                    pass
+        if hasattr(node, "saved_tensors"):
+            try:
+                add(node.saved_tensors)
+            except RuntimeError:
+                pass
+        stack.extend(nxt for nxt, _ in node.next_functions)
+    return sum(storages.values()), len(seen)
 
 
 def measure_adapters(names: list[str], args: dict) -> list[dict]:
@@ -172,8 +203,9 @@ def measure_adapters(names: list[str], args: dict) -> list[dict]:
                 raise RuntimeError(f"the {name} measurement failed (exit code {p.exitcode}); see its traceback above")
             r = q.get()
             results.append(r)
-            print(f"  {name:8s} host {r['host_attention']:5s}  saved for backward: direct {r['direct'] / 2**20:8.2f} MiB"
-                  f"   with capture {r['capture'] / 2**20:8.2f} MiB   -> {r['ratio']:.3f}x"
+            print(f"  {name:8s} host {r['host_attention']:5s}  saved for backward: direct {r['direct'] / 2**20:8.3f} MiB"
+                  f"   with capture {r['capture'] / 2**20:8.3f} MiB (capture alone "
+                  f"{(r['capture'] - r['direct']) / 2**10:+.1f} KiB)   -> {r['ratio']:.4f}x"
                   f"{'   (target <= 1.2x)' if r['host_attention'] == 'sdpa' else ''}", flush=True)
     return results
 

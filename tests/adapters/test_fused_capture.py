@@ -249,3 +249,13 @@ def test_capture_under_torch_compile():
     g = torch.autograd.grad((out + rec_eager.attention.square().sum()), layer.qkv.weight)[0]
     g_c = torch.autograd.grad((out_c + rec_comp.attention.square().sum()), layer.qkv.weight)[0]
     assert (g - g_c).abs().max() < 1e-5
+
+
+def test_unknown_host_attention_option_is_a_user_error():
+    from afp.errors import UserError
+    from afp_adapters.pi05.adapter import PI05Adapter
+    from afp_adapters.smolvla.adapter import SmolVLAAdapter
+
+    for cls in (SmolVLAAdapter, PI05Adapter):
+        with pytest.raises(UserError, match="use one of"):
+            cls(attention="flash")
