@@ -4,7 +4,11 @@ The test suite runs the same check with ``backend="aot_eager"`` (tests/adapters/
 code generation takes about two minutes on the shared 2-core CPU, too long for the suite, so it lives here.
 Exit code 0 when the compiled layer's a-bar and gradients equal the eager ones.
 
-    python scripts/check_compile_capture.py [--backend inductor] [--device cpu|cuda]
+``--flex`` (meant for a GPU, where flex attention is compiled; no GPU was lent when this was written, so it has
+not run there): also checks :func:`afp.kit.flex_probe_attention` against the row probe, values and gradients,
+with a boolean mask, on ``--device``.
+
+    python scripts/check_compile_capture.py [--backend inductor] [--device cpu|cuda] [--flex]
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from afp.kit import AttentionRecord, TokenGrid, ViewGrid, causal_row_mask  # noqa: E402
+from afp.kit import AttentionRecord, TokenGrid, ViewGrid, causal_row_mask, flex_probe_attention, probe_attention  # noqa: E402
 
 ROWS = [5, 9, 13]
 
@@ -42,6 +46,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--backend", default="inductor")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--flex", action="store_true", help="also check the flex log-sum-exp route on --device")
     args = ap.parse_args()
     torch.manual_seed(0)
     dev = torch.device(args.device)
@@ -62,7 +67,33 @@ def main() -> int:
     ok = len(rec_c) == 1 and rec_c.attention.requires_grad and d_abar < 1e-6 and d_grad < 1e-5
     print(f"backend={args.backend} device={dev}: compile + first call {took:.1f} s, |a-bar diff| {d_abar:.2e}, "
           f"|grad diff| {d_grad:.2e} -> {'ok' if ok else 'FAILED'}")
+    if args.flex:
+        ok = check_flex(dev) and ok
     return 0 if ok else 1
+
+
+def check_flex(dev: torch.device) -> bool:
+    """flex_probe_attention vs probe_attention (float32, GQA, boolean causal + padding mask), values and gradients."""
+    g = torch.Generator().manual_seed(0)
+    q = torch.randn(2, 8, 256, 64, generator=g).to(dev).requires_grad_()
+    k = torch.randn(2, 2, 256, 64, generator=g).to(dev).requires_grad_()
+    pad = torch.ones(2, 256, dtype=torch.bool, device=dev)
+    pad[1, 240:] = False
+    rows = torch.arange(200, 216, device=dev)
+    mask = causal_row_mask(rows, 256, pad)
+    cols = torch.arange(1, 129, device=dev)
+    t0 = time.perf_counter()
+    a = flex_probe_attention(q, k, rows, cols, mask=mask, rows_already_selected=False).attention
+    took = time.perf_counter() - t0
+    b = probe_attention(q, k, rows, cols, mask=mask).attention
+    ga = torch.autograd.grad(a.square().sum(), (q, k))
+    gb = torch.autograd.grad(b.square().sum(), (q, k))
+    dv = float((a - b).abs().max())
+    dg = max(float((x - y).abs().max()) for x, y in zip(ga, gb))
+    ok = dv < 1e-6 and dg < 1e-6
+    print(f"flex route on {dev}: first call {took:.1f} s, |a-bar diff| {dv:.2e}, |grad diff| {dg:.2e} -> "
+          f"{'ok' if ok else 'FAILED'}")
+    return ok
 
 
 if __name__ == "__main__":
