@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import default_collate
 
 from afp.atomic import atomic_write_text, storage_errors
-from afp.constants import camera_short_name, mask_feature_key
+from afp.constants import IMAGE_PREFIX, camera_short_name, mask_feature_key
 from afp.data import MaskedLeRobotDataset, load_metadata
 from afp.diagnose import DiagnoseError
 from afp.diagnose.overlay import attention_to_image, blend, save_grid
@@ -102,7 +102,7 @@ def _check_policy_cameras(label: str, path: str, setting: str, dataset: str, met
     feats = saved.get("input_features") if isinstance(saved, dict) else None
     if not isinstance(feats, dict):
         return
-    wanted = [k for k in feats if k.startswith("observation.images.")]
+    wanted = [k for k in feats if k.startswith(IMAGE_PREFIX)]
     have = list(getattr(meta, "camera_keys", []))
     absent = [k for k in wanted if k not in have]
     if absent:

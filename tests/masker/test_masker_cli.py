@@ -109,7 +109,7 @@ def test_user_errors_exit_2_without_traceback(tmp_path: Path, paper_root: Path):
     res = _Flat(_train(paper_root, tmp_path / "r2", "--set", "model.d_model=60"))
     assert res.exit_code == 2 and "model" in res.output and "divisible" in res.output
     res = _Flat(_train(tmp_path / "missing", tmp_path / "r3"))
-    assert res.exit_code == 2 and "not a folder" in res.output
+    assert res.exit_code == 2 and "does not exist" in res.output
     res = _Flat(runner.invoke(masker_app, ["train", "--data", str(paper_root), "--out", str(tmp_path / "r4"), "--resume",
                                            "--set", "preset=small", "--set", "model.text_encoder=hashing"]))
     assert res.exit_code == 2 and "no checkpoints to resume from" in res.output
