@@ -156,7 +156,7 @@ def _attempt_star(args) -> tuple[int, bool, bool]:
 
 # -- main side -----------------------------------------------------------------------------------------
 def _prepare_cache(out: Path, config: CollectConfig) -> Path:
-    cache = cache_dir(out)
+    cache = partial_cache_dir(out)
     key_path = cache / "config.json"
     if key_path.exists():
         try:
@@ -176,7 +176,7 @@ def _prepare_cache(out: Path, config: CollectConfig) -> Path:
     return cache
 
 
-def cache_dir(out: Path) -> Path:
+def partial_cache_dir(out: Path) -> Path:
     """``<out>.partial``: the per-seed cache of a collection into ``out``."""
     return out.with_name(out.name + ".partial")
 
