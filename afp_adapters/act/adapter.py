@@ -125,6 +125,30 @@ class ACTAdapter(AdapterBase):
     def preprocess(self, policy: nn.Module, batch: dict[str, Any]) -> dict[str, Any]:
         return self.io.preprocess(policy, batch)
 
+    def policy_loss(self, policy: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
+        """ACT's own loss, plus ``info["loss_weight"]``: the count its L1 loss divides by.
+
+        LeRobot's ACT averages the L1 error over the *non-padded* action entries of the whole batch, a count
+        that differs between samples near an episode's end; a multi-process run weights each rank's loss
+        by it so that the ranks' losses add up to the one-process loss exactly (see docs/distributed.md).
+        With ``use_vae`` the KL term is a mean over samples instead, so no single weight is exact and none
+        is reported (the trainer then weights by samples).
+        """
+        loss, info = policy.forward(dict(batch))
+        info = dict(info or {})
+        weight = self.loss_weight(policy, batch)
+        if weight is not None:
+            info["loss_weight"] = weight
+        return loss, info
+
+    @staticmethod
+    def loss_weight(policy: nn.Module, batch: Mapping[str, Any]) -> float | None:
+        """Non-padded action entries of ``batch`` (what ACT's L1 loss divides by); None under ``use_vae``."""
+        if policy.config.use_vae or "action_is_pad" not in batch:
+            return None
+        # Never 0: a sample's first action (the current frame's) is never padding.
+        return float(int((~batch["action_is_pad"]).sum()) * batch["action"].shape[-1])
+
     # -- attention ------------------------------------------------------------------------------------
     def attention_capture(
         self, policy: nn.Module, batch: Mapping[str, Any], *, reference: bool = False

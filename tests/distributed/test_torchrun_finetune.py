@@ -49,11 +49,29 @@ def _env() -> dict[str, str]:
             "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _launcher(kind: str) -> list[str]:
+    """The launcher's command line for 2 processes on this machine (gloo on the CPU)."""
+    if kind == "torchrun":
+        return [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    # accelerate's own default port (29500) may be taken by a neighbouring test run: give it a free one.
+    return [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+            "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no",
+            "--main_process_port", str(_free_port())]
+
+
 def _torchrun(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], *extra: str,
-              wait: bool = True) -> subprocess.Popen | subprocess.CompletedProcess:
-    """``torchrun --standalone --nproc-per-node 2 -m afp.cli.main finetune ...`` (stdout+stderr in a log file)."""
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "afp.cli.main", *_args(dataset, out, steps, batch, sets), *extra]
+              wait: bool = True, launcher: str = "torchrun") -> subprocess.Popen | subprocess.CompletedProcess:
+    """``torchrun --standalone --nproc-per-node 2 -m afp.cli.main finetune ...`` (stdout+stderr in a log file);
+    ``launcher="accelerate"``: the same under ``accelerate launch --multi_gpu --num_processes 2``."""
+    cmd = [*_launcher(launcher), "-m", "afp.cli.main", *_args(dataset, out, steps, batch, sets), *extra]
     logf = open(out.parent / f"{out.name}.{len(list(out.parent.glob(out.name + '.*.log')))}.log", "w")
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=_env(), text=True, cwd=ROOT)
     if not wait:
@@ -201,3 +219,20 @@ def test_two_ranks_without_afp_equal_one_process(toy_dataset, tmp_path):
     assert diff < 1e-5, diff
     moved = _max_diff(_weights(single, steps), {k: torch.zeros_like(v) for k, v in _weights(single, steps).items()})
     assert moved > 1e-3  # the comparison is not between untrained weights
+
+
+def test_accelerate_launch_two_processes_equal_one_process(toy_dataset, tmp_path):
+    """`accelerate launch --multi_gpu --num_processes 2` (torchrun with gloo underneath) sets the same
+    environment: 2 steps of global batch 4 give the single-process weights, with a disjoint index split."""
+    steps, batch, sets = 2, 4, ["policy.dropout=0", "save_every=2"]
+    single, multi = tmp_path / "single", tmp_path / "accel"
+    _single(toy_dataset, single, steps, batch, sets)
+    proc = _torchrun(toy_dataset, multi, steps, batch, sets, launcher="accelerate")
+    assert proc.returncode == 0, _log_text(multi)
+    diff = _max_diff(_weights(single, steps), _weights(multi, steps))
+    print("accelerate launch, max |w_2ranks - w_1process|:", diff)
+    assert diff < 1e-5, diff
+    r0, r1 = _trace(multi, 0), _trace(multi, 1)
+    assert {r["world"] for r in r0 + r1} == {2} and [r["step"] for r in r0] == [r["step"] for r in r1] == [1, 2]
+    for a, b, c in zip(_trace(single, 0), r0, r1):
+        assert b["indices"][0] + c["indices"][0] == a["indices"][0] and b["projected"] == c["projected"] == a["projected"]
