@@ -119,6 +119,7 @@ class TrainState:
     config: dict[str, Any]
     fingerprint: str
     extra: dict[str, Any]
+    world_size: int = 1  # processes of the run that wrote it
 
 
 def _step_dirs(ckpt_root: Path) -> list[Path]:
@@ -287,17 +288,12 @@ def load_checkpoint(
     """Restore weights, optimiser, scheduler and this rank's RNG in place; return the step and saved config.
 
     Every file is checked against its sha256 first (unless ``verified``: :func:`latest_checkpoint` just
-    did), so a corrupt checkpoint changes nothing. A checkpoint holds one RNG state per rank, so it resumes
-    only under the world size that wrote it.
+    did), so a corrupt checkpoint changes nothing. A checkpoint holds one RNG state per rank; under
+    another world size none is restored (``TrainState.world_size`` tells the caller, whose config check
+    keeps the global batch the same).
     """
     state = json.loads((path / "state.json").read_text()) if verified else verify_checkpoint(path)
     saved_world = int(state.get("world_size", 1))
-    if saved_world != world_size:
-        raise CheckpointError(
-            f"checkpoint {path} was written by {saved_world} process(es) but this run has {world_size}: it holds one "
-            f"RNG state per process, so resume with {saved_world} process(es) "
-            f"(torchrun --nproc-per-node {saved_world}, same --batch-size)"
-        )
     if state.get("fingerprint") != fp:
         raise CheckpointError(
             f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
@@ -321,10 +317,13 @@ def load_checkpoint(
         raise CheckpointError(f"checkpoint {path}: optimiser state does not fit: {e}") from e
     if scheduler is not None and state.get("scheduler") is not None:
         scheduler.load_state_dict(state["scheduler"])
-    if rank == 0:
+    if saved_world != world_size:
+        pass  # the streams belong to another split; the trainer re-seeds each step (afp.trainer.step_seed)
+    elif rank == 0:
         _set_rng_state({k: v for k, v in rng_t.items() if not k.startswith("rank")}, state["rng"])
     else:
         prefix = f"rank{rank}."
         _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
                        state["rng_ranks"][rank - 1])
-    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}))
+    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}),
+                      world_size=saved_world)

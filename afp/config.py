@@ -65,6 +65,16 @@ class AFPConfig(_Strict):
         return self.active or self.monitor
 
 
+class LogConfig(_Strict):
+    """Where log rows go besides log.jsonl and curves.png (rank 0 only; see :mod:`afp.run_log`)."""
+
+    tensorboard: Literal["auto"] | bool = Field(
+        "auto", description="TensorBoard events in <output_dir>/tensorboard; auto = when tensorboard is installed")
+    wandb: bool = Field(False, description="log to Weights & Biases (needs wandb installed)")
+    project: str = Field("afp", description="W&B project")
+    run_name: str | None = Field(None, description="W&B run name; default: the output folder's name")
+
+
 class FinetuneConfig(_Strict):
     adapter: str
     dataset: str
@@ -85,6 +95,11 @@ class FinetuneConfig(_Strict):
     save_every: int = Field(500, gt=0)
     keep_checkpoints: int = Field(2, gt=0)
     rank_trace: bool = Field(False, description="each process writes ranks/rank<R>.jsonl: its sample indices and projection decision per step")
+    skip_nonfinite: bool = Field(
+        False, description="a step whose losses or gradients are not finite is skipped (no update) and counted, "
+                           "instead of stopping the run")
+    max_nonfinite_in_row: int = Field(5, ge=1, description="skip_nonfinite: stop after this many skipped steps in a row")
+    log: LogConfig = Field(default_factory=LogConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     afp: AFPConfig = Field(default_factory=AFPConfig)
@@ -102,7 +117,7 @@ class FinetuneConfig(_Strict):
 
 # Fields that may differ between a run and its resumption (everything else must match).
 RESUMABLE_CHANGES = {"steps", "log_every", "save_every", "keep_checkpoints", "num_workers", "output_dir",
-                     "rank_trace"}
+                     "rank_trace", "log", "skip_nonfinite", "max_nonfinite_in_row"}
 
 
 def _parse_value(text: str) -> Any:

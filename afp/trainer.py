@@ -15,6 +15,7 @@ import random
 import signal
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -44,10 +45,25 @@ from afp.mask_store import mask_feature_key
 from afp.pcgrad import Gram, afp_backward, combine, gramian, is_conflict, pcgrad_coefficients, take_grads
 from afp.plugins import get_adapter
 from afp.protocol import adapter_info, check_attention
+from afp.run_log import RunLoggers, check_loggers
+
+#: How checkpoints' runs draw randomness: re-seeded per (seed, step, rank) (:func:`step_seed`).
+RNG_SCHEME = "per-step"
 
 
 class TrainingError(UserError, RuntimeError):
     """Training cannot go on (NaN loss, bad batch); the last checkpoint is kept."""
+
+
+class NonFiniteStep(TrainingError):
+    """This step's losses or gradients are not finite; every rank raises it at the same step (from reduced values).
+
+    ``stop``: whether the step's collective stop flag was set (a skipped step must not lose it).
+    """
+
+    def __init__(self, message: str, stop: bool = False) -> None:
+        super().__init__(message)
+        self.stop = stop
 
 
 @dataclass
@@ -58,6 +74,8 @@ class FinetuneResult:
     first: dict[str, float] = field(default_factory=dict)
     last: dict[str, float] = field(default_factory=dict)
     projections: int = 0
+    #: Steps skipped for non-finite losses or gradients (``skip_nonfinite``).
+    skipped: int = 0
     interrupted: bool = False
     #: The signal (``signal.SIGTERM``, ``signal.SIGINT``) that stopped the run, if one did.
     stop_signal: int | None = None
@@ -67,6 +85,17 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def step_seed(seed: int, step: int, rank: int) -> int:
+    """The seed of (run seed, step, rank): every training step re-seeds all generators with it.
+
+    So a step's randomness (dropout, sampled noise, augmentation in the main process) is a pure function of
+    where it stands in the run, not of the generators' history: a resume needs no saved RNG stream, and a
+    resume on another number of processes continues as an uninterrupted run of that number would from
+    this step (exactly the one-process run wherever the policy's training draws nothing at random).
+    """
+    return int(np.random.SeedSequence([seed & (2**64 - 1), step, rank]).generate_state(1, np.uint64)[0])
 
 
 @dataclass
@@ -203,6 +232,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
               stop_after: int | None) -> FinetuneResult:
     if not ctx.main:
         log, progress = (lambda m: None), False
+    check_loggers(cfg.log)  # every rank: all refuse together, before anything is written
     out = Path(cfg.output_dir)
     if ctx.main:
         with storage_errors(out, "create the output folder"):
@@ -234,8 +264,6 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         with torch.no_grad():
             for p in params:  # the same seed builds the same weights; rank 0's are made the reference anyway
                 dist.broadcast(p.data, src=0)
-        # Training randomness (dropout, noise) per rank: the same streams on every rank would correlate them.
-        seed_everything(cfg.seed + 7919 * ctx.rank + 1)
     fp = fingerprint(cfg.adapter, named)
     optimizer = make_optimizer(params, cfg)
     scheduler = make_scheduler(optimizer, cfg)
@@ -260,9 +288,16 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
                                 verified=True, rank=ctx.rank, world_size=ctx.world)
         _check_resume_config(state.config, cfg)
+        if state.world_size != ctx.world and state.extra.get("rng") != RNG_SCHEME:
+            raise CheckpointError(
+                f"checkpoint {ckpt} was written by {state.world_size} process(es) before randomness was drawn per "
+                f"step, so it resumes only under {state.world_size} (torchrun --nproc-per-node {state.world_size})")
         start = state.step
         projections_total = int(state.extra.get("projections", 0))
-        log(f"resumed from {ckpt} at step {start}")
+        skipped_total = int(state.extra.get("skipped", 0))
+        moved = (f" (written by {state.world_size} process(es), now {ctx.world}: same global batch)"
+                 if state.world_size != ctx.world else "")
+        log(f"resumed from {ckpt} at step {start}{moved}")
         if ctx.main:
             rows = [r for r in read_jsonl(log_path) if r.get("step", 0) <= start]
             atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in rows))
@@ -272,7 +307,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     else:
         if has_checkpoints(out):
             raise CheckpointError(f"{out} already holds checkpoints: pass --resume to continue, or choose a new output_dir")
-        projections_total = 0
+        projections_total = skipped_total = 0
         if ctx.main:
             atomic_write_text(log_path, "")
         if cfg.rank_trace:
@@ -294,7 +329,12 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         # (dropout, VAE sampling) or a resumed run would diverge from an uninterrupted one.
         generator=torch.Generator().manual_seed(cfg.seed),
     )
-    result = FinetuneResult(out, start, None, projections=projections_total)
+    result = FinetuneResult(out, start, None, projections=projections_total, skipped=skipped_total)
+    loggers = (RunLoggers(cfg.log, out, start=start, run_config=cfg.model_dump(mode="json"), name=out.name)
+               if ctx.main else None)
+    if loggers is not None and loggers.active:
+        log(f"logging to {' and '.join(loggers.active)} ({out / 'tensorboard'} for TensorBoard)"
+            if loggers.tb is not None else f"logging to {' and '.join(loggers.active)}")
     window = _Window()
     stop = _StopSignals()
 
@@ -307,7 +347,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             states = gathered
         if ctx.main:
             save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
-                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
+                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections, "skipped": result.skipped,
+                                                               "rng": RNG_SCHEME},
                             keep=cfg.keep_checkpoints, rng_states=states if ctx.active else None)
         if ctx.active:
             dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
@@ -325,6 +366,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                    TextColumn("{task.fields[stats]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                    disable=not progress, transient=False)
     step = start
+    in_row = 0  # consecutive skipped (non-finite) steps
     last_saved = start if resume else -1
     early = False
     agreed_stop = False  # under torchrun: some rank was signalled (agreed in the step's all-reduce)
@@ -334,6 +376,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             t_last = time.perf_counter()
             batches = iter(loader)
             while not agreed_stop and (ctx.active or stop.signum is None):
+                seed_everything(step_seed(cfg.seed, step, ctx.rank))
                 try:
                     item = next(batches)
                 except StopIteration:
@@ -343,8 +386,26 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                         raise
                     break  # a terminal's Ctrl-C also reaches loader workers; the state after `step` is intact
                 t0 = time.perf_counter()
-                stats, agreed_stop = _train_step(adapter, policy, item["micro"], item["indices"], cameras, cfg, named, params, optimizer,
-                                                 scheduler, step, device, ctx, stop)
+                try:
+                    stats, agreed_stop = _train_step(adapter, policy, item["micro"], item["indices"], cameras, cfg, named,
+                                                     params, optimizer, scheduler, step, device, ctx, stop)
+                    in_row = 0
+                except NonFiniteStep as e:
+                    optimizer.zero_grad(set_to_none=True)
+                    if not cfg.skip_nonfinite:
+                        raise TrainingError(f"{e}; stopping (last checkpoint kept); --set skip_nonfinite=true skips "
+                                            "such steps instead") from None
+                    in_row += 1
+                    result.skipped += 1
+                    log(f"step {step + 1} skipped: {e} ({in_row} in a row, {result.skipped} in all)")
+                    if in_row >= cfg.max_nonfinite_in_row:
+                        raise TrainingError(f"{in_row} steps in a row were not finite (limit max_nonfinite_in_row="
+                                            f"{cfg.max_nonfinite_in_row}); stopping (last checkpoint kept)") from None
+                    with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()": on purpose
+                        warnings.simplefilter("ignore", UserWarning)
+                        scheduler.step()  # the schedule follows the step count, skipped steps included
+                    stats, agreed_stop = {"skipped": 1.0, "action_loss": math.nan}, e.stop
+                stats.setdefault("skipped", 0.0)
                 stats["step_time"] = time.perf_counter() - t0
                 result.projections += int(stats.get("projected", 0) or 0)
                 window.add(**stats)
@@ -358,10 +419,12 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                     result.first = {k: v for k, v in stats.items() if isinstance(v, float)}
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     row = _log_row(step, window, result.projections, scheduler, time.perf_counter() - t_last)
+                    row["skipped_total"] = result.skipped
                     t_last = time.perf_counter()
                     if ctx.main:
                         with log_path.open("a") as f:
                             f.write(json.dumps(row) + "\n")
+                        loggers.scalars(row)
                     result.last = {k: v for k, v in row.items() if isinstance(v, float)}
                     window = _Window()
                     bar.update(task, stats=_bar_text(row))
@@ -378,6 +441,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             if result.interrupted and last_saved != step:
                 checkpoint(step)  # a second signal during this save stops at once; the previous one is kept
     finally:
+        if loggers is not None:
+            loggers.close()
         if ctx.main:
             plot_curves(read_jsonl(log_path), out / "curves.png",
                         title=f"{cfg.adapter} lam={cfg.afp.lam} mode={cfg.afp.mode}")
@@ -396,6 +461,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     result.policy_dir = policy_dir
     atomic_write_text(out / "summary.json", json.dumps({
         "steps": step, "first": result.first, "last": result.last, "projections": result.projections,
+        "skipped_steps": result.skipped,
         "projection_rate": result.projections / max(1, step) if cfg.afp.mode == "pcgrad" else None,
         "policy_dir": str(policy_dir), "processes": ctx.world,
     }, indent=2))
@@ -509,8 +575,6 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
             out = adapter.forward(policy, batch, capture=measured)
         act = float(out.action_loss.detach())
         if not math.isfinite(act):
-            if not ctx.active:
-                raise TrainingError(f"step {step}: action loss is {act}; stopping (last checkpoint kept)")
             local[6] += 1
         weight = float(out.info.get("loss_weight", n_local))
         weights.append(weight)
@@ -535,9 +599,13 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
             kept.append((out, gl, n_local))
     local[5] = float(stop.signum is not None)
     agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+    agreed_stop = agreed[5] > 0
     if agreed[6] > 0:
-        raise TrainingError(f"step {step}: the action loss is not finite on {int(agreed[6])} micro-batch(es) "
-                            "across processes; stopping (last checkpoint kept)")
+        where = " across processes" if ctx.active else ""
+        raise NonFiniteStep(f"step {step + 1}: the action loss is not finite on {int(agreed[6])} micro-batch(es){where}",
+                            agreed_stop)
+    if active and not math.isfinite(agreed[1]):
+        raise NonFiniteStep(f"step {step + 1}: L_AFP is not finite", agreed_stop)
     kept_total, w_total = agreed[2], agreed[7]
     stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
     if measured:
@@ -555,31 +623,38 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
                 pc = afp_backward(out.action_loss * s_act, gl.loss * s_afp, named, lam=cfg.afp.lam,
                                   mode=cfg.afp.mode)  # type: ignore[arg-type]
             except FloatingPointError as e:
-                raise TrainingError(f"step {step}: {e}; stopping (last checkpoint kept)") from e
+                raise NonFiniteStep(f"step {step + 1}: {e}", agreed_stop) from e
             if cfg.afp.mode == "pcgrad":
                 stats.update(cosine=pc.cosine, projected=float(pc.projected), g_act_norm=pc.g_act_norm,
                              g_afp_norm=pc.g_afp_norm)
         else:
             (out.action_loss * (s_act / ctx.world)).backward()
     elif active:
-        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, w_total, kept_total, cfg, step))
+        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, w_total, kept_total, cfg, step, agreed_stop))
     if ctx.active and not active:
         reduced = _sum_over_ranks(ctx, ps, [p.grad for p in ps])
         for p, g in zip(ps, reduced):
             p.grad = g
     for k, v in info.items():
         stats.setdefault(k, v)
+    # The update's gradients are the same on every rank (reduced), so every rank takes the same decision here.
+    grads = [p.grad for p in ps if p.grad is not None]
     if cfg.optim.grad_clip is not None:
-        gn = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
-        stats["grad_norm"] = float(gn)
+        gn = float(torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip))
+        stats["grad_norm"] = gn
+    else:
+        gn = float(torch.nn.utils.get_total_norm(grads)) if grads else 0.0
+    if not math.isfinite(gn):
+        raise NonFiniteStep(f"step {step + 1}: the gradient norm is {gn}", agreed_stop)
     optimizer.step()
     scheduler.step()
     optimizer.zero_grad(set_to_none=True)
-    return stats, agreed[5] > 0
+    return stats, agreed_stop
 
 
 def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list | None, acc_afp: list | None,
-                         n_total: float, kept_total: float, cfg: FinetuneConfig, step: int) -> dict[str, float]:
+                         n_total: float, kept_total: float, cfg: FinetuneConfig, step: int,
+                         agreed_stop: bool = False) -> dict[str, float]:
     """Gradient accumulation: PCGrad on the whole step's gradients, from their sums over micro-batches and ranks.
 
     ``acc_act`` sums the gradients of (action loss x its weight), ``acc_afp`` of (L_AFP x kept samples); the
@@ -593,8 +668,8 @@ def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list
     kf = 1.0 / kept_total if kept_total > 0 else 0.0
     gram = Gram(raw[0] * ka * ka, raw[1] * ka * kf, raw[2] * kf * kf)
     if not all(math.isfinite(v) for v in gram):
-        raise TrainingError(f"step {step}: the gradients are not finite (|g_act|^2={gram.act_act}, "
-                            f"|g_afp|^2={gram.afp_afp}); stopping (last checkpoint kept)")
+        raise NonFiniteStep(f"step {step + 1}: the gradients are not finite (|g_act|^2={gram.act_act}, "
+                            f"|g_afp|^2={gram.afp_afp})", agreed_stop)
     c_act, c_afp = pcgrad_coefficients(gram, cfg.afp.lam, cfg.afp.mode)  # type: ignore[arg-type]
     combine(ps, g_act, g_afp, c_act * ka, c_afp * kf, consume=True)
     if cfg.afp.mode != "pcgrad":
@@ -622,7 +697,7 @@ def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: f
         v = w.mean(k)
         if v is not None:
             row[k] = v
-    n = w.counts.get("action_loss", 0)
+    n = w.counts.get("step_time", 0)
     if "projected" in w.counts:
         row["projections_window"] = int(w.total("projected"))
         row["projection_rate"] = w.total("projected") / max(1, w.counts["projected"])
@@ -631,6 +706,8 @@ def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: f
     if "empty_masks" in w.counts:
         row["empty_mask_samples"] = int(w.total("empty_masks"))
         row["zero_attention_samples"] = int(w.total("zero_attention"))
+    if w.total("skipped"):
+        row["skipped_window"] = int(w.total("skipped"))
     row["lr"] = float(scheduler.get_last_lr()[0])
     row["steps_in_window"] = n
     row["wall_s"] = elapsed
@@ -638,7 +715,7 @@ def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: f
 
 
 def _bar_text(row: dict[str, Any]) -> str:
-    parts = [f"act {row['action_loss']:.4f}"]
+    parts = [f"act {row['action_loss']:.4f}" if "action_loss" in row else "act -"]
     if "afp_loss" in row:
         parts.append(f"afp {row['afp_loss']:.4f}")
     if "cosine" in row:

@@ -7,7 +7,6 @@ by samples do not.
 
 from __future__ import annotations
 
-import torch
 from torch.utils.data import default_collate
 
 

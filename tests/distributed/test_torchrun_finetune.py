@@ -26,12 +26,11 @@ from afp.config import load_config
 from afp.trainer import finetune
 
 ROOT = Path(__file__).resolve().parents[2]
-# chunk_size=1: LeRobot's ACT divides its L1 loss by the number of non-padded action entries, a count that
-# differs between samples near an episode's end; with one action step nothing is padded, so the loss is a
-# plain mean over samples and per-rank losses weighted by samples sum to the global one (the ACT adapter
-# does not report info["loss_weight"], which would make longer chunks exact too).
+# chunk_size=4 on 12-frame episodes: the chunks of an episode's last 3 frames are padded, and LeRobot's ACT
+# divides its L1 loss by the non-padded action entries; the ACT adapter reports that count as
+# info["loss_weight"], which the trainer weights each rank's loss by, so padded batches are exact too.
 TINY_ACT = ["policy.dim_model=32", "policy.n_heads=4", "policy.dim_feedforward=64", "policy.n_encoder_layers=1",
-            "policy.chunk_size=1", "policy.n_action_steps=1"]
+            "policy.chunk_size=4", "policy.n_action_steps=4"]
 # SGD, not Adam: Adam's first steps move each weight by about +-lr whatever the gradient's size, so the float
 # rounding of a near-zero gradient entry (sum of two halves vs one sum) becomes an lr-sized difference; SGD's
 # update is linear in the gradient, so rounding stays rounding.
@@ -113,11 +112,22 @@ def _max_diff(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> float:
     return max(float((a[k] - b[k]).abs().max()) for k in a)
 
 
-def test_two_ranks_equal_one_process_on_the_global_batch(toy_dataset, tmp_path):
-    """PCGrad, dropout off, K=3 steps of global batch 4: weights, decisions and sample split as one process."""
-    steps, batch, sets = 3, 4, ["policy.dropout=0", "save_every=3"]
-    single = tmp_path / "single"
-    _single(toy_dataset, single, steps, batch, sets)
+REF_STEPS, REF_BATCH = 5, 4
+
+
+@pytest.fixture(scope="module")
+def reference(toy_dataset, tmp_path_factory) -> Path:
+    """One process, dropout off, global batch 4: a checkpoint after each of 5 steps (what the launches match)."""
+    out = tmp_path_factory.mktemp("reference") / "single"
+    _single(toy_dataset, out, REF_STEPS, REF_BATCH, ["policy.dropout=0", "save_every=1", f"keep_checkpoints={REF_STEPS}"])
+    return out
+
+
+def test_two_ranks_equal_one_process_on_the_global_batch(toy_dataset, reference, tmp_path):
+    """PCGrad, dropout off, K=3 steps of global batch 4: weights, decisions and sample split as one process.
+    Then the 2-rank checkpoint resumes in one process (same global batch) to step 5: as the one-process run."""
+    steps, batch, sets = 3, REF_BATCH, ["policy.dropout=0", "save_every=3"]
+    single = reference
     multi = tmp_path / "multi"
     proc = _torchrun(toy_dataset, multi, steps, batch, sets)
     assert proc.returncode == 0, _log_text(multi)
@@ -127,7 +137,7 @@ def test_two_ranks_equal_one_process_on_the_global_batch(toy_dataset, tmp_path):
     print("max |w_2ranks - w_1process|:", diff)
     assert diff < 1e-5, diff
     assert (multi / "policy" / "model.safetensors").exists()
-    ref, r0, r1 = _trace(single, 0), _trace(multi, 0), _trace(multi, 1)
+    ref, r0, r1 = _trace(single, 0)[:steps], _trace(multi, 0), _trace(multi, 1)
     assert [r["step"] for r in ref] == [r["step"] for r in r0] == [r["step"] for r in r1] == [1, 2, 3]
     assert {r["world"] for r in r0 + r1} == {2} and {r["world"] for r in ref} == {1}
     for a, b, c in zip(ref, r0, r1):
@@ -143,6 +153,15 @@ def test_two_ranks_equal_one_process_on_the_global_batch(toy_dataset, tmp_path):
     for a, b in zip(rows_s, rows_m):
         assert abs(a["action_loss"] - b["action_loss"]) < 1e-5 and abs(a["afp_loss"] - b["afp_loss"]) < 1e-5
     print("projected per step:", [r["projected"] for r in ref], "cosines:", [r["cosine"] for r in ref])
+
+    # Another world size, the same global batch: the 2-rank checkpoint continues in one process.
+    resumed = _single(toy_dataset, multi, REF_STEPS, batch, ["policy.dropout=0", f"save_every={REF_STEPS}"], resume=True)
+    assert resumed.steps_done == REF_STEPS
+    diff = _max_diff(_weights(single, REF_STEPS), _weights(multi, REF_STEPS))
+    print("2 ranks to step 3, then 1 process to step 5, vs 1 process throughout: max |dw|", diff)
+    assert diff < 1e-5, diff
+    assert [r["step"] for r in _trace(multi, 0)] == list(range(1, REF_STEPS + 1))
+    assert [r["indices"] for r in _trace(multi, 0)[steps:]] == [r["indices"] for r in _trace(single, 0)[steps:]]
 
 
 def test_grad_accum_two_equals_a_twice_larger_batch(toy_dataset, tmp_path):
@@ -169,7 +188,7 @@ def _wait(cond, proc: subprocess.Popen, timeout: float = 240) -> None:
 def test_kill_one_rank_then_resume_continues_from_the_last_checkpoint(toy_dataset, tmp_path):
     """Dropout on, grad_accum=2: SIGKILL rank 1 mid-run, resume, SIGTERM rank 1 alone (the stop is agreed:
     both ranks save at the same step): that checkpoint is bit-identical to the uninterrupted 2-rank run's at
-    the same step (so each rank's RNG state came back from the checkpoint); a 1-process resume is refused."""
+    the same step (each rank's randomness is a function of (seed, step, rank)); a changed batch is refused."""
     steps, batch = 8, 2
     sets = ["save_every=2", "grad_accum=2", "optim.lr=0.001"]  # dropout stays on (ACT's default 0.1)
     ref = tmp_path / "ref"  # a checkpoint at every step (save_every and keep_checkpoints may differ on resume)
@@ -184,8 +203,8 @@ def test_kill_one_rank_then_resume_continues_from_the_last_checkpoint(toy_datase
     killed_at = len(_trace(out, 1))
     assert killed_at < steps, "the run finished before the kill"
 
-    with pytest.raises(CheckpointError, match="written by 2 process"):
-        _single(toy_dataset, out, steps, batch, sets, resume=True)
+    with pytest.raises(CheckpointError, match="batch_size: checkpoint 2 vs now 4"):  # a mismatched config
+        _single(toy_dataset, out, steps, 4, sets, resume=True)
 
     old_pid = _trace(out, 1)[-1]["pid"]
     proc = _torchrun(toy_dataset, out, steps, batch, sets, "--resume", wait=False)
@@ -221,18 +240,17 @@ def test_two_ranks_without_afp_equal_one_process(toy_dataset, tmp_path):
     assert moved > 1e-3  # the comparison is not between untrained weights
 
 
-def test_accelerate_launch_two_processes_equal_one_process(toy_dataset, tmp_path):
+def test_accelerate_launch_two_processes_equal_one_process(toy_dataset, reference, tmp_path):
     """`accelerate launch --multi_gpu --num_processes 2` (torchrun with gloo underneath) sets the same
     environment: 2 steps of global batch 4 give the single-process weights, with a disjoint index split."""
-    steps, batch, sets = 2, 4, ["policy.dropout=0", "save_every=2"]
-    single, multi = tmp_path / "single", tmp_path / "accel"
-    _single(toy_dataset, single, steps, batch, sets)
-    proc = _torchrun(toy_dataset, multi, steps, batch, sets, launcher="accelerate")
+    steps, sets = 2, ["policy.dropout=0", "save_every=2"]
+    multi = tmp_path / "accel"
+    proc = _torchrun(toy_dataset, multi, steps, REF_BATCH, sets, launcher="accelerate")
     assert proc.returncode == 0, _log_text(multi)
-    diff = _max_diff(_weights(single, steps), _weights(multi, steps))
+    diff = _max_diff(_weights(reference, steps), _weights(multi, steps))
     print("accelerate launch, max |w_2ranks - w_1process|:", diff)
     assert diff < 1e-5, diff
     r0, r1 = _trace(multi, 0), _trace(multi, 1)
     assert {r["world"] for r in r0 + r1} == {2} and [r["step"] for r in r0] == [r["step"] for r in r1] == [1, 2]
-    for a, b, c in zip(_trace(single, 0), r0, r1):
+    for a, b, c in zip(_trace(reference, 0), r0, r1):
         assert b["indices"][0] + c["indices"][0] == a["indices"][0] and b["projected"] == c["projected"] == a["projected"]
