@@ -57,8 +57,9 @@ class RunLoggers:
         if tensorboard_enabled(cfg):
             from torch.utils.tensorboard import SummaryWriter
 
-            # purge_step: events at or after the first step this run makes are from an abandoned future.
-            self.tb = SummaryWriter(log_dir=str(out / TB_DIR), purge_step=start + 1 if start else None)
+            # purge_step: events at or after the first step this run makes are from an abandoned attempt
+            # (a resume redoes the steps after its checkpoint; a fresh run, all of them).
+            self.tb = SummaryWriter(log_dir=str(out / TB_DIR), purge_step=start + 1)
         if cfg.wandb:
             import wandb
 

@@ -1,10 +1,12 @@
-"""`afp finetune` under torchrun: 2 processes, gloo, CPU, tiny ACT on the built-in toy dataset.
+"""`afp finetune` under torchrun and accelerate launch: 2 processes, gloo, CPU, tiny ACT on the toy dataset.
 
-The reference is a single-process run of the same configuration (same global batch). With dropout off the
-weights after K steps agree to float tolerance (sums over two ranks round differently), the projection
-decision of every step is the same on both ranks and in the single process, and the ranks' sample indices
-split the single-process batch. Runs are the real CLI under the real launcher (`python -m
-torch.distributed.run`); each launch costs ~10 s of start-up on a 2-core machine, so there are few.
+The reference is a single-process run of the same configuration (same global batch), shared by the tests
+that compare with it. With dropout off the weights after K steps agree to float tolerance (sums over two
+ranks round differently), the projection decision of every step is the same on both ranks and in the
+single process, the ranks' sample indices split the single-process batch, and a 2-rank checkpoint resumes
+in one process as the one-process run. Runs are the real CLI under the real launchers (`python -m
+torch.distributed.run`, `accelerate launch`); each launch costs ~10 s of start-up on an idle 2-core machine
+(far more under load), so there are few.
 """
 
 from __future__ import annotations
