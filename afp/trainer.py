@@ -333,8 +333,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     loggers = (RunLoggers(cfg.log, out, start=start, run_config=cfg.model_dump(mode="json"), name=out.name)
                if ctx.main else None)
     if loggers is not None and loggers.active:
-        log(f"logging to {' and '.join(loggers.active)} ({out / 'tensorboard'} for TensorBoard)"
-            if loggers.tb is not None else f"logging to {' and '.join(loggers.active)}")
+        where = {"tensorboard": f"TensorBoard ({out / 'tensorboard'})", "wandb": f"W&B (project {cfg.log.project})"}
+        log(f"logging to {' and '.join(where[k] for k in loggers.active)}")
     window = _Window()
     stop = _StopSignals()
 
