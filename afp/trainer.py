@@ -347,8 +347,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             states = gathered
         if ctx.main:
             save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
-                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections, "skipped": result.skipped,
-                                                               "rng": RNG_SCHEME},
+                            config=cfg.model_dump(mode="json"), fp=fp,
+                            extra={"projections": result.projections, "skipped": result.skipped, "rng": RNG_SCHEME},
                             keep=cfg.keep_checkpoints, rng_states=states if ctx.active else None)
         if ctx.active:
             dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
