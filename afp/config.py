@@ -71,6 +71,16 @@ class AFPConfig(_Strict):
         return self.active or self.monitor
 
 
+class LogConfig(_Strict):
+    """Where log rows go besides log.jsonl and curves.png (rank 0 only; see :mod:`afp.run_log`)."""
+
+    tensorboard: Literal["auto"] | bool = Field(
+        "auto", description="TensorBoard events in <output_dir>/tensorboard; auto = when tensorboard is installed")
+    wandb: bool = Field(False, description="log to Weights & Biases (needs wandb installed)")
+    project: str = Field("afp", description="W&B project")
+    run_name: str | None = Field(None, description="W&B run name; default: the output folder's name")
+
+
 class FinetuneConfig(_Strict):
     adapter: str
     dataset: str
@@ -92,6 +102,11 @@ class FinetuneConfig(_Strict):
     keep_checkpoints: int = Field(2, gt=0)
     rank_trace: bool = Field(False, description="each process writes ranks/rank<R>.jsonl: its sample indices and projection decision per step")
     fsdp: bool = Field(False, description="under torchrun: shard parameters, gradients and optimiser state with FSDP2 (fully_shard); see docs/distributed.md")
+    skip_nonfinite: bool = Field(
+        False, description="a step whose losses or gradients are not finite is skipped (no update) and counted, "
+                           "instead of stopping the run")
+    max_nonfinite_in_row: int = Field(5, ge=1, description="skip_nonfinite: stop after this many skipped steps in a row")
+    log: LogConfig = Field(default_factory=LogConfig)
     optim: OptimConfig = Field(default_factory=OptimConfig)
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     afp: AFPConfig = Field(default_factory=AFPConfig)
@@ -114,6 +129,9 @@ class FinetuneConfig(_Strict):
         if self.afp.pcgrad_every > 1 and self.fsdp:
             raise ValueError("afp.pcgrad_every > 1 is not implemented under fsdp=true (FSDP takes exact PCGrad "
                              "every step); set afp.pcgrad_every=1")
+        if self.skip_nonfinite and self.fsdp:
+            raise ValueError("skip_nonfinite=true is not implemented under fsdp=true (a non-finite step stops the "
+                             "run); set skip_nonfinite=false")
         return self
 
     def to_yaml(self) -> str:
@@ -122,7 +140,7 @@ class FinetuneConfig(_Strict):
 
 # Fields that may differ between a run and its resumption (everything else must match).
 RESUMABLE_CHANGES = {"steps", "log_every", "save_every", "keep_checkpoints", "num_workers", "output_dir",
-                     "rank_trace"}
+                     "rank_trace", "log", "skip_nonfinite", "max_nonfinite_in_row"}
 
 
 def _parse_value(text: str) -> Any:

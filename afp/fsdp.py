@@ -413,7 +413,8 @@ def load_checkpoint(path: Path, *, policy: nn.Module, named: list, optimizer: to
         prefix = f"rank{rank}."
         _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
                        state["rng_ranks"][rank - 1])
-    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}))
+    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}),
+                      world_size=saved_world)
 
 
 # -- the final policy -------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ import random
 import signal
 import threading
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -53,10 +54,25 @@ from afp.pcgrad import (
 )
 from afp.plugins import get_adapter
 from afp.protocol import adapter_info, check_attention
+from afp.run_log import RunLoggers, check_loggers
+
+#: How checkpoints' runs draw randomness: re-seeded per (seed, step, rank) (:func:`step_seed`).
+RNG_SCHEME = "per-step"
 
 
 class TrainingError(UserError, RuntimeError):
     """Training cannot go on (NaN loss, bad batch); the last checkpoint is kept."""
+
+
+class NonFiniteStep(TrainingError):
+    """This step's losses or gradients are not finite; every rank raises it at the same step (from reduced values).
+
+    ``stop``: whether the step's collective stop flag was set (a skipped step must not lose it).
+    """
+
+    def __init__(self, message: str, stop: bool = False) -> None:
+        super().__init__(message)
+        self.stop = stop
 
 
 @dataclass
@@ -67,6 +83,8 @@ class FinetuneResult:
     first: dict[str, float] = field(default_factory=dict)
     last: dict[str, float] = field(default_factory=dict)
     projections: int = 0
+    #: Steps skipped for non-finite losses or gradients (``skip_nonfinite``).
+    skipped: int = 0
     interrupted: bool = False
     #: The signal (``signal.SIGTERM``, ``signal.SIGINT``) that stopped the run, if one did.
     stop_signal: int | None = None
@@ -76,6 +94,17 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+def step_seed(seed: int, step: int, rank: int) -> int:
+    """The seed of (run seed, step, rank): every training step re-seeds all generators with it.
+
+    So a step's randomness (dropout, sampled noise, augmentation in the main process) is a pure function of
+    where it stands in the run, not of the generators' history: a resume needs no saved RNG stream, and a
+    resume on another number of processes continues as an uninterrupted run of that number would from
+    this step (exactly the one-process run wherever the policy's training draws nothing at random).
+    """
+    return int(np.random.SeedSequence([seed & (2**64 - 1), step, rank]).generate_state(1, np.uint64)[0])
 
 
 @dataclass
@@ -216,6 +245,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
               stop_after: int | None) -> FinetuneResult:
     if not ctx.main:
         log, progress = (lambda m: None), False
+    check_loggers(cfg.log)  # every rank: all refuse together, before anything is written
     out = Path(cfg.output_dir)
     if ctx.main:
         with storage_errors(out, "create the output folder"):
@@ -247,8 +277,6 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         with torch.no_grad():
             for p in params:  # the same seed builds the same weights; rank 0's are made the reference anyway
                 dist.broadcast(p.data, src=0)
-        # Training randomness (dropout, noise) per rank: the same streams on every rank would correlate them.
-        seed_everything(cfg.seed + 7919 * ctx.rank + 1)
     if cfg.fsdp:  # shards in place: from here on `named` holds the sharded (DTensor) parameters
         from afp import fsdp
 
@@ -284,11 +312,18 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
                                     verified=True, rank=ctx.rank, world_size=ctx.world)
         _check_resume_config(state.config, cfg)
+        if state.world_size != ctx.world and state.extra.get("rng") != RNG_SCHEME:
+            raise CheckpointError(
+                f"checkpoint {ckpt} was written by {state.world_size} process(es) before randomness was drawn per "
+                f"step, so it resumes only under {state.world_size} (torchrun --nproc-per-node {state.world_size})")
         start = state.step
         projections_total = int(state.extra.get("projections", 0))
         if kstep is not None and "pcgrad_schedule" in state.extra:
             kstep.load_state_dict(state.extra["pcgrad_schedule"])
-        log(f"resumed from {ckpt} at step {start}")
+        skipped_total = int(state.extra.get("skipped", 0))
+        moved = (f" (written by {state.world_size} process(es), now {ctx.world}: same global batch)"
+                 if state.world_size != ctx.world else "")
+        log(f"resumed from {ckpt} at step {start}{moved}")
         if ctx.main:
             rows = [r for r in read_jsonl(log_path) if r.get("step", 0) <= start]
             atomic_write_text(log_path, "".join(json.dumps(r) + "\n" for r in rows))
@@ -298,7 +333,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     else:
         if has_checkpoints(out):
             raise CheckpointError(f"{out} already holds checkpoints: pass --resume to continue, or choose a new output_dir")
-        projections_total = 0
+        projections_total = skipped_total = 0
         if ctx.main:
             atomic_write_text(log_path, "")
         if cfg.rank_trace:
@@ -320,15 +355,22 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         # (dropout, VAE sampling) or a resumed run would diverge from an uninterrupted one.
         generator=torch.Generator().manual_seed(cfg.seed),
     )
-    result = FinetuneResult(out, start, None, projections=projections_total)
+    result = FinetuneResult(out, start, None, projections=projections_total, skipped=skipped_total)
+    loggers = (RunLoggers(cfg.log, out, start=start, run_config=cfg.model_dump(mode="json"), name=out.name)
+               if ctx.main else None)
+    if loggers is not None and loggers.active:
+        where = {"tensorboard": f"TensorBoard ({out / 'tensorboard'})", "wandb": f"W&B (project {cfg.log.project})"}
+        log(f"logging to {' and '.join(where[k] for k in loggers.active)}")
     window = _Window()
     stop = _StopSignals()
 
     def checkpoint(step: int) -> None:
         # Collective under torchrun: every rank hands its RNG state to rank 0, which alone writes.
+        extra = {"projections": result.projections, "skipped": result.skipped, "rng": RNG_SCHEME,
+                 **({"pcgrad_schedule": kstep.state_dict()} if kstep is not None else {})}
         if cfg.fsdp:  # every rank writes its shards too
             fsdp.save_checkpoint(out, step=step, policy=policy, named=named, optimizer=optimizer, scheduler=scheduler,
-                                 config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections},
+                                 config=cfg.model_dump(mode="json"), fp=fp, extra=extra,
                                  keep=cfg.keep_checkpoints, rank=ctx.rank, world=ctx.world)
             return
         states = [rng_state()]
@@ -338,8 +380,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             states = gathered
         if ctx.main:
             save_checkpoint(out, step=step, named_params=named, optimizer=optimizer, scheduler=scheduler,
-                            config=cfg.model_dump(mode="json"), fp=fp, extra={"projections": result.projections,
-                                   **({"pcgrad_schedule": kstep.state_dict()} if kstep is not None else {})},
+                            config=cfg.model_dump(mode="json"), fp=fp, extra=extra,
                             keep=cfg.keep_checkpoints, rng_states=states if ctx.active else None)
         if ctx.active:
             dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
@@ -357,6 +398,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                    TextColumn("{task.fields[stats]}"), TimeElapsedColumn(), TimeRemainingColumn(),
                    disable=not progress, transient=False)
     step = start
+    in_row = 0  # consecutive skipped (non-finite) steps
     last_saved = start if resume else -1
     early = False
     agreed_stop = False  # under torchrun: some rank was signalled (agreed in the step's all-reduce)
@@ -366,6 +408,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             t_last = time.perf_counter()
             batches = iter(loader)
             while not agreed_stop and (ctx.active or stop.signum is None):
+                seed_everything(step_seed(cfg.seed, step, ctx.rank))
                 try:
                     item = next(batches)
                 except StopIteration:
@@ -377,7 +420,25 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                 t0 = time.perf_counter()
                 args = (adapter, policy, item["micro"], item["indices"], cameras, cfg, named, params, optimizer,
                         scheduler, step, device, ctx, stop)
-                stats, agreed_stop = fsdp.train_step(*args) if cfg.fsdp else _train_step(*args, kstep=kstep)
+                try:
+                    stats, agreed_stop = fsdp.train_step(*args) if cfg.fsdp else _train_step(*args, kstep=kstep)
+                    in_row = 0
+                except NonFiniteStep as e:
+                    optimizer.zero_grad(set_to_none=True)
+                    if not cfg.skip_nonfinite:
+                        raise TrainingError(f"{e}; stopping (last checkpoint kept); --set skip_nonfinite=true skips "
+                                            "such steps instead") from None
+                    in_row += 1
+                    result.skipped += 1
+                    log(f"step {step + 1} skipped: {e} ({in_row} in a row, {result.skipped} in all)")
+                    if in_row >= cfg.max_nonfinite_in_row:
+                        raise TrainingError(f"{in_row} steps in a row were not finite (limit max_nonfinite_in_row="
+                                            f"{cfg.max_nonfinite_in_row}); stopping (last checkpoint kept)") from None
+                    with warnings.catch_warnings():  # "scheduler.step() before optimizer.step()": on purpose
+                        warnings.simplefilter("ignore", UserWarning)
+                        scheduler.step()  # the schedule follows the step count, skipped steps included
+                    stats, agreed_stop = {"skipped": 1.0, "action_loss": math.nan}, e.stop
+                stats.setdefault("skipped", 0.0)
                 stats["step_time"] = time.perf_counter() - t0
                 result.projections += int(stats.get("projected", 0) or 0)
                 window.add(**stats)
@@ -391,10 +452,12 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                     result.first = {k: v for k, v in stats.items() if isinstance(v, float)}
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     row = _log_row(step, window, result.projections, scheduler, time.perf_counter() - t_last)
+                    row["skipped_total"] = result.skipped
                     t_last = time.perf_counter()
                     if ctx.main:
                         with log_path.open("a") as f:
                             f.write(json.dumps(row) + "\n")
+                        loggers.scalars(row)
                     result.last = {k: v for k, v in row.items() if isinstance(v, float)}
                     window = _Window()
                     bar.update(task, stats=_bar_text(row))
@@ -411,6 +474,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             if result.interrupted and last_saved != step:
                 checkpoint(step)  # a second signal during this save stops at once; the previous one is kept
     finally:
+        if loggers is not None:
+            loggers.close()
         if ctx.main:
             plot_curves(read_jsonl(log_path), out / "curves.png",
                         title=f"{cfg.adapter} lam={cfg.afp.lam} mode={cfg.afp.mode}")
@@ -432,6 +497,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     result.policy_dir = policy_dir
     atomic_write_text(out / "summary.json", json.dumps({
         "steps": step, "first": result.first, "last": result.last, "projections": result.projections,
+        "skipped_steps": result.skipped,
         "projection_rate": result.projections / max(1, step) if cfg.afp.mode == "pcgrad" else None,
         "policy_dir": str(policy_dir), "processes": ctx.world,
     }, indent=2))
@@ -546,8 +612,6 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
             out = adapter.forward(policy, batch, capture=measured)
         act = float(out.action_loss.detach())
         if not math.isfinite(act):
-            if not ctx.active:
-                raise TrainingError(f"step {step}: action loss is {act}; stopping (last checkpoint kept)")
             local[6] += 1
         weight = float(out.info.get("loss_weight", n_local))
         weights.append(weight)
@@ -572,9 +636,13 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
             kept.append((out, gl, n_local))
     local[5] = float(stop.signum is not None)
     agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+    agreed_stop = agreed[5] > 0
     if agreed[6] > 0:
-        raise TrainingError(f"step {step}: the action loss is not finite on {int(agreed[6])} micro-batch(es) "
-                            "across processes; stopping (last checkpoint kept)")
+        where = " across processes" if ctx.active else ""
+        raise NonFiniteStep(f"step {step + 1}: the action loss is not finite on {int(agreed[6])} micro-batch(es){where}",
+                            agreed_stop)
+    if active and not math.isfinite(agreed[1]):
+        raise NonFiniteStep(f"step {step + 1}: L_AFP is not finite", agreed_stop)
     kept_total, w_total = agreed[2], agreed[7]
     stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
     if measured:
@@ -593,31 +661,38 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
                       else afp_backward(out.action_loss * s_act, gl.loss * s_afp, named, lam=cfg.afp.lam,
                                         mode=cfg.afp.mode))  # type: ignore[arg-type]
             except FloatingPointError as e:
-                raise TrainingError(f"step {step}: {e}; stopping (last checkpoint kept)") from e
+                raise NonFiniteStep(f"step {step + 1}: {e}", agreed_stop) from e
             if cfg.afp.mode == "pcgrad":
                 stats.update(cosine=pc.cosine, projected=float(pc.projected), g_act_norm=pc.g_act_norm,
                              g_afp_norm=pc.g_afp_norm)
         else:
             (out.action_loss * (s_act / ctx.world)).backward()
     elif active:
-        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, w_total, kept_total, cfg, step))
+        stats.update(_combine_accumulated(ctx, ps, acc_act, acc_afp, w_total, kept_total, cfg, step, agreed_stop))
     if ctx.active and not active:
         reduced = _sum_over_ranks(ctx, ps, [p.grad for p in ps])
         for p, g in zip(ps, reduced):
             p.grad = g
     for k, v in info.items():
         stats.setdefault(k, v)
+    # The update's gradients are the same on every rank (reduced), so every rank takes the same decision here.
+    grads = [p.grad for p in ps if p.grad is not None]
     if cfg.optim.grad_clip is not None:
-        gn = torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
-        stats["grad_norm"] = float(gn)
+        gn = float(torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip))
+        stats["grad_norm"] = gn
+    else:
+        gn = float(torch.nn.utils.get_total_norm(grads)) if grads else 0.0
+    if not math.isfinite(gn):
+        raise NonFiniteStep(f"step {step + 1}: the gradient norm is {gn}", agreed_stop)
     optimizer.step()
     scheduler.step()
     optimizer.zero_grad(set_to_none=True)
-    return stats, agreed[5] > 0
+    return stats, agreed_stop
 
 
 def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list | None, acc_afp: list | None,
-                         n_total: float, kept_total: float, cfg: FinetuneConfig, step: int) -> dict[str, float]:
+                         n_total: float, kept_total: float, cfg: FinetuneConfig, step: int,
+                         agreed_stop: bool = False) -> dict[str, float]:
     """Gradient accumulation: PCGrad on the whole step's gradients, from their sums over micro-batches and ranks.
 
     ``acc_act`` sums the gradients of (action loss x its weight), ``acc_afp`` of (L_AFP x kept samples); the
@@ -631,8 +706,8 @@ def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list
     kf = 1.0 / kept_total if kept_total > 0 else 0.0
     gram = Gram(raw[0] * ka * ka, raw[1] * ka * kf, raw[2] * kf * kf)
     if not all(math.isfinite(v) for v in gram):
-        raise TrainingError(f"step {step}: the gradients are not finite (|g_act|^2={gram.act_act}, "
-                            f"|g_afp|^2={gram.afp_afp}); stopping (last checkpoint kept)")
+        raise NonFiniteStep(f"step {step + 1}: the gradients are not finite (|g_act|^2={gram.act_act}, "
+                            f"|g_afp|^2={gram.afp_afp})", agreed_stop)
     c_act, c_afp = pcgrad_coefficients(gram, cfg.afp.lam, cfg.afp.mode)  # type: ignore[arg-type]
     combine(ps, g_act, g_afp, c_act * ka, c_afp * kf, consume=True)
     if cfg.afp.mode != "pcgrad":
@@ -666,7 +741,7 @@ def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: f
         v = w.mean(k)
         if v is not None:
             row[k] = v
-    n = w.counts.get("action_loss", 0)
+    n = w.counts.get("step_time", 0)
     if "projected" in w.counts:
         row["projections_window"] = int(w.total("projected"))
         row["projection_rate"] = w.total("projected") / max(1, w.counts["projected"])
@@ -675,6 +750,8 @@ def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: f
     if "empty_masks" in w.counts:
         row["empty_mask_samples"] = int(w.total("empty_masks"))
         row["zero_attention_samples"] = int(w.total("zero_attention"))
+    if w.total("skipped"):
+        row["skipped_window"] = int(w.total("skipped"))
     row["lr"] = float(scheduler.get_last_lr()[0])
     row["steps_in_window"] = n
     row["wall_s"] = elapsed
@@ -682,7 +759,7 @@ def _log_row(step: int, w: _Window, projections: int, scheduler: Any, elapsed: f
 
 
 def _bar_text(row: dict[str, Any]) -> str:
-    parts = [f"act {row['action_loss']:.4f}"]
+    parts = [f"act {row['action_loss']:.4f}" if "action_loss" in row else "act -"]
     if "afp_loss" in row:
         parts.append(f"afp {row['afp_loss']:.4f}")
     if "cosine" in row:
