@@ -56,11 +56,13 @@ __all__ = [
 ]
 
 # The error root, the plugin hook marker, the registry and the AFP loss pieces: what plugins and integrations
-# (e.g. integrations/lerobot-train) need besides capture, so they too import nothing of afp outside the kit.
+# (e.g. integrations/lerobot-train, which combines the PCGrad pieces in its own forward) need besides capture,
+# so they too import nothing of afp outside the kit.
 from afp.errors import AfpError, UserError  # noqa: E402
 from afp.grounding import afp_loss, pool_mask_to_grid  # noqa: E402
 from afp.hookspecs import hookimpl  # noqa: E402
-from afp.pcgrad import afp_backward  # noqa: E402
+from afp.pcgrad import Gram, afp_backward, gramian, is_conflict, pcgrad_coefficients, take_grads  # noqa: E402
 from afp.plugins import get_adapter  # noqa: E402
 
-__all__ += ["AfpError", "UserError", "afp_backward", "afp_loss", "get_adapter", "hookimpl", "pool_mask_to_grid"]
+__all__ += ["AfpError", "Gram", "UserError", "afp_backward", "afp_loss", "get_adapter", "gramian", "hookimpl", "is_conflict",
+            "pcgrad_coefficients", "pool_mask_to_grid", "take_grads"]

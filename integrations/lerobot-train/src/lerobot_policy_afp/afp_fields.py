@@ -25,9 +25,8 @@ from typing import Any, Sequence
 
 import torch
 
-from afp.errors import UserError
+from afp.kit import Gram, UserError, gramian, is_conflict, pcgrad_coefficients, take_grads
 from afp.kit.lerobot import MASK_PREFIX, is_mask_key
-from afp.pcgrad import Gram, gramian, is_conflict, pcgrad_coefficients, take_grads
 
 #: ``afp_mode`` values: PCGrad (as ``afp finetune``'s default), the plain weighted sum, or no AFP term.
 MODES = ("pcgrad", "weighted", "off")
