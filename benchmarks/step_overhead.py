@@ -195,8 +195,8 @@ def compare_training(adapter, policy, samples: list, args: argparse.Namespace) -
     """Exact PCGrad vs PCGradSchedule(every=K) over the same N steps: final losses and projection rates."""
     initial = {k: v.detach().clone() for k, v in policy.state_dict().items()}
     results = {}
-    ks = [int(k) for k in str(args.compare_every).split(",")] if args.compare_every else [args.every]
-    for name in ["exact"] + [f"kstep{k}" for k in ks]:
+    ks = [int(k) for k in str(args.compare_every).split(",")] if args.compare_every else [1, args.every]
+    for name in ["exact" if k == 1 else f"kstep{k}" for k in ks]:  # run one K per process to run them in parallel
         policy.load_state_dict(initial)  # the same weights for both runs (the adapter's per-policy state stays)
         torch.manual_seed(0)  # the same dropout / noise draws
         pol = policy
@@ -261,7 +261,7 @@ def main() -> None:
                     help="instead of timing: N Adam steps from the same initial weights with exact PCGrad and with "
                          "the K-step option, on the same batches; prints both runs' losses and projection rates")
     ap.add_argument("--compare-every", default="", metavar="K1,K2",
-                    help="with --train: the K values compared against exact PCGrad (default: --every)")
+                    help="with --train: the K values to run, 1 = exact PCGrad (default: 1,--every)")
     ap.add_argument("--linear-rows", action="store_true",
                     help="instead of timing: where the per-layer (activation x output-gradient) Gramian would pay")
     ap.add_argument("--profile", type=int, default=0, metavar="N",
