@@ -12,7 +12,10 @@ other execution strategies can reuse them:
 - :func:`take_grads` - one loss's gradients (``None`` for parameters it does not reach);
 - :func:`gramian` - ``[<a,a>, <a,f>, <f,f>]`` as one float64 device tensor (no sync, all-reducible);
 - :func:`pcgrad_coefficients` - ``(c_act, c_afp)`` from the Gramian (the projection decision);
-- :func:`combine` - accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` in fresh storage.
+- :func:`combine` - accumulate ``c_act * g_act + c_afp * g_afp`` into ``p.grad`` in fresh storage;
+- :func:`take_grads_batched` / :func:`gramian_stacked` - both gradients from ONE backward vmapped over the two
+  losses and their Gramian (``afp_backward(..., route="batched")``: exact, the FLOPs of two passes; see
+  docs/performance.md for when it pays).
 
 (A caller that can get the Gramian another way can also skip :func:`combine` and run one backward of
 ``c_act * L_act + c_afp * L_afp``, which has the same gradient.) :class:`PCGradSchedule` is the
