@@ -23,6 +23,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 import torch.distributed as dist
+from pydantic import ValidationError
 from torch.utils.data import DataLoader
 
 from afp.atomic import atomic_write_text, storage_errors
@@ -181,7 +182,12 @@ def make_scheduler(opt: torch.optim.Optimizer, cfg: FinetuneConfig) -> torch.opt
 
 
 def _check_resume_config(saved: dict[str, Any], current: FinetuneConfig) -> None:
+    """Refuse a resume whose configuration changed; fields added since the checkpoint compare at their defaults."""
     now = current.model_dump(mode="json")
+    try:  # a checkpoint from before a new field (e.g. afp.pcgrad_every) holds what that field's default means
+        saved = FinetuneConfig.model_validate(saved).model_dump(mode="json")
+    except ValidationError:
+        pass  # compared as saved: the differences are listed below
     diffs = [k for k in now if k not in RESUMABLE_CHANGES and saved.get(k) != now[k]]
     if diffs:
         detail = "; ".join(f"{k}: checkpoint {saved.get(k)!r} vs now {now[k]!r}" for k in diffs)
