@@ -123,7 +123,9 @@ def _overlap(a: tuple[float, float], b: tuple[float, float]) -> bool:
 
 
 def _excludes_zero(d: dict[str, Any]) -> bool:
-    return d["lo"] == d["lo"] and (d["lo"] > 0 or d["hi"] < 0)
+    from afp.diagnose.stats import decides
+
+    return decides(d)
 
 
 def _sign_word(d: dict[str, Any], higher: str = "higher", lower: str = "lower") -> str:
@@ -134,27 +136,32 @@ def verdicts(result: dict[str, Any]) -> list[str]:
     """Plain sentences comparing AFP with direct, each decided by its 95% interval(s)."""
     out = []
     diag = result["diagnose"]["results"]
+    from afp.diagnose.stats import MIN_UNITS
+
     for s in ("id", "ood"):
         if s not in diag["afp"] or s not in diag["direct"]:
             continue
         a, d = diag["afp"][s]["soft_iou"], diag["direct"][s]["soft_iou"]
         if a["n"] and d["n"]:
-            sep = not _overlap((a["lo"], a["hi"]), (d["lo"], d["hi"]))
+            few = min(a.get("episodes", MIN_UNITS), d.get("episodes", MIN_UNITS)) < MIN_UNITS
+            sep = not few and not _overlap((a["lo"], a["hi"]), (d["lo"], d["hi"]))
             better = "higher" if a["mean"] > d["mean"] else "lower"
             out.append(f"Grounding, {s.upper()}: AFP's Soft-IoU is {better} than direct's ({a['mean']:.3f} vs {d['mean']:.3f}); "
-                       + ("the 95% intervals do not overlap." if sep else "the 95% intervals overlap, so this sample does not separate them."))
+                       + ("the 95% intervals do not overlap." if sep else
+                          f"too few held-out episodes (< {MIN_UNITS}) to separate them." if few else
+                          "the 95% intervals overlap, so this sample does not separate them."))
     cs = contrasts(result)
     by = {(c["measure"], c["setting"]): c for c in cs}
     for s in diag["direct"]:
         c = by.get(("object_soft_iou", s))
         if c is not None and s in ("id", "ood"):
             out.append(f"Grounding on the task objects alone (no robot), {s.upper()}: AFP minus direct Soft-IoU = {_fmt_ci(c)}; "
-                       + (f"AFP is {_sign_word(c)}." if _excludes_zero(c) else "the interval includes 0: no difference shown."))
+                       + (f"AFP is {_sign_word(c)}." if _excludes_zero(c) else "no difference shown (the interval includes 0, or too few pairs)."))
     for s in diag["direct"]:
         c = by.get(("action_error", s))
         if c is not None:
             out.append(f"Open-loop action error, {s}: AFP minus direct = {_fmt_ci(c, 4)} (paired over {c['pairs']} episodes); "
-                       + (f"AFP's error is {_sign_word(c)}." if _excludes_zero(c) else "the interval includes 0: no difference shown."))
+                       + (f"AFP's error is {_sign_word(c)}." if _excludes_zero(c) else "no difference shown (the interval includes 0, or too few pairs)."))
     gaps = result["diagnose"].get("gaps", {})
     for p in ("direct", "afp"):
         for s, g in gaps.get(p, {}).items():
@@ -163,13 +170,13 @@ def verdicts(result: dict[str, Any]) -> list[str]:
                 continue
             out.append(f"Cost of the shift for {p}, {s} minus id action error = {_fmt_ci(ae, 4)}; "
                        + ((f"the shift {'raises' if ae['mean'] > 0 else 'lowers'} its error.") if _excludes_zero(ae)
-                          else "the interval includes 0: no cost shown."))
+                          else "no cost shown (the interval includes 0, or too few pairs)."))
     for s in diag["direct"]:
         c = by.get(("action_error gap to id", s))
         if c is not None:
             out.append(f"Does AFP lose less under {s}? AFP's gap minus direct's = {_fmt_ci(c, 4)}; "
                        + ((f"AFP's gap is {_sign_word(c, 'larger', 'smaller')}.") if _excludes_zero(c)
-                          else "the interval includes 0: no difference shown."))
+                          else "no difference shown (the interval includes 0, or too few pairs)."))
     for s in diag["direct"]:
         dc, ac = diag["direct"][s].get("cue_share"), diag["afp"][s].get("cue_share")
         c = by.get(("cue_share", s))
@@ -185,7 +192,7 @@ def verdicts(result: dict[str, Any]) -> list[str]:
         a, d = result["eval"]["afp"][s], result["eval"]["direct"][s]
         out.append(f"Success, {s.upper()}: AFP {a['successes']}/{a['episodes']} vs direct {d['successes']}/{d['episodes']}; "
                    f"paired on {c['pairs']} shared scene seeds the difference is {_fmt_ci(c, 2)} (McNemar p = {c['mcnemar_p']:.3f}); "
-                   + ("the interval excludes 0." if _excludes_zero(c) else "the interval includes 0: no difference shown at this number of rollouts."))
+                   + ("the interval excludes 0." if _excludes_zero(c) else "no difference shown at this number of rollouts (the interval includes 0, or too few pairs)."))
     if all(result["eval"][p][s]["successes"] == 0 for p in result["eval"] for s in result["eval"][p]):
         out.append("Neither policy solved any rollout: at this training budget the success comparison says nothing about AFP.")
     return out

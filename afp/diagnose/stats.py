@@ -57,6 +57,16 @@ def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float,
 # Frames of one episode are not independent (same layout, neighbouring states): every interval below
 # resamples whole episodes (or scene seeds), never frames.
 N_BOOT = 2000
+MIN_UNITS = 3
+"""Fewer resampled units (episodes, seeds) than this give an interval but never a claimed difference."""
+
+
+def decides(d: dict[str, Any] | None) -> bool:
+    """Whether a paired difference ``d`` (from :func:`paired_bootstrap` / :func:`paired_success`) shows a
+    difference: enough pairs, and a 95% interval that excludes 0."""
+    if not d or d.get("pairs", 0) < MIN_UNITS or d["lo"] != d["lo"]:
+        return False
+    return d["lo"] > 0 or d["hi"] < 0
 
 
 def episode_means(values: Sequence[float], episodes: Sequence[Any]) -> dict[Any, float]:

@@ -73,7 +73,9 @@ def rows(result: dict[str, Any]) -> list[dict[str, str]]:
 
 
 def _excl0(c: dict[str, Any] | None) -> bool:
-    return bool(c) and c["lo"] == c["lo"] and (c["lo"] > 0 or c["hi"] < 0)
+    from afp.diagnose.stats import decides
+
+    return decides(c)
 
 
 def verdicts(result: dict[str, Any]) -> list[str]:
@@ -87,7 +89,7 @@ def verdicts(result: dict[str, Any]) -> list[str]:
                 continue
             word = ("higher" if d["mean"] > 0 else "lower") if _excl0(d) else None
             out.append(f"{name} vs {ref}, {label}: {_fmt_ci(d, digits)} (paired over {d['pairs']} episodes); "
-                       + (f"{name} is {word}." if word else "the interval includes 0: no difference shown."))
+                       + (f"{name} is {word}." if word else "no difference shown (the interval includes 0, or fewer than 3 episodes)."))
     return out
 
 

@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from afp.cli.main import app
 from afp.config import load_config
 from afp.diagnose.stats import (
+    decides,
     episode_bootstrap,
     mcnemar_exact,
     mean_ci,
@@ -59,6 +60,7 @@ def test_paired_bootstrap_and_mcnemar():
     d = paired_bootstrap(a, b)
     assert d["pairs"] == 8 and d["mean"] == pytest.approx(0.5) and d["lo"] == pytest.approx(0.5) == d["hi"]
     assert paired_bootstrap(a, {99: 1.0})["pairs"] == 0
+    assert decides(d) and not decides(paired_bootstrap({0: 0.0}, {0: 1.0}))  # one pair: an interval, never a claim
     assert mcnemar_exact(0, 0) == 1.0
     assert mcnemar_exact(0, 6) == pytest.approx(2 / 64)  # 6 discordant pairs, all one way
     assert mcnemar_exact(3, 3) == 1.0

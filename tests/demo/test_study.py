@@ -28,7 +28,7 @@ def test_quick_study_runs_every_arm_and_checkpoint(quick_study):
         for k in (3, 6):
             assert f"train_{arm}_{k}" in stages and f"evaluate_{arm}_{k}" in stages
     assert stages.index("train_direct_6") < stages.index("train_afp_gt_3")  # direct first
-    for word in ("afp_gt", "shuffled", "action error OOD", "report.html"):
+    for word in ("afp_gt", "shuffled", "OOD open-loop action error", "report.html"):
         assert word in output
 
 
@@ -48,6 +48,8 @@ def test_quick_study_report_has_table_convergence_and_seeds(quick_study):
     # the control's masks come from other episodes, recorded in its recipe
     assert rep["masks"]["shuffled"]["episode_from"] == {"0": 1, "1": 0}
     assert "soft_iou ood" in rep["contrasts"]["shuffled"] and "afp_gt" not in rep["contrasts"]
+    # one held-out episode per setting in --quick: intervals of zero width, and no verdict claims a difference
+    assert rep["verdicts"] and all("no difference shown" in v for v in rep["verdicts"])
     assert rep["stages_total_seconds"] > 0 and rep["machine"]["cpus"] >= 1
     html = (out / "report.html").read_text()
     assert len(re.findall(r"src='data:image/png;base64,", html)) == 2 and "quick run" in html
