@@ -143,3 +143,17 @@ def test_paste_dataset_copies_the_set_with_pasted_frames(toy_dataset, tmp_path):
     cam = sorted(gt.cameras)[0]
     a, b = gt.read_episode(0)[cam], pm.read_episode(0)[cam]
     assert a.shape == b.shape and (b <= a + 1e-3).all() and (b < a - 0.5).any()
+
+
+def test_blank_attention_reads_a_real_policy_on_flat_frames(toy_dataset):
+    from afp.data import load_metadata
+    from afp.plugins import get_adapter
+    from afp.study.sinks import blank_attention
+
+    adapter = get_adapter("act")
+    policy = adapter.build_policy(load_metadata(str(toy_dataset)), {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64,
+                                                                     "n_encoder_layers": 1, "chunk_size": 4, "n_action_steps": 4})
+    att = blank_attention(adapter, policy, str(toy_dataset), frames=4)
+    assert att.shape == (8,) and torch.isfinite(att).all() and (att >= 0).all()  # two cameras, 2x2 tokens each at 64 px
+    assert 0 < float(att.sum()) <= 1 + 1e-5
+    assert sink_tokens(att, 1.0 + 1e-6) != [] or torch.allclose(att, att.mean().expand_as(att))
