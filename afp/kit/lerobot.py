@@ -358,6 +358,43 @@ def config_flags(policy: nn.Module, *names: str) -> dict[str, bool]:
     return {n: bool(getattr(cfg, n)) for n in names}
 
 
+#: Host attention kernels a :class:`SdpaHost` adapter can give the policies it builds or loads.
+HOST_KERNELS = ("sdpa", "eager")
+
+
+class HostAttentionError(UserError, ValueError):
+    """An ``attention=`` option the adapter does not know."""
+
+
+class SdpaHost:
+    """For LeRobot VLAs that lerobot runs with eager attention: afp gives every policy the adapter builds or
+    loads the kernel named by ``attention`` (``"sdpa"``, the default, or lerobot's ``"eager"``), the same for
+    direct and AFP runs so their comparison is fair. Put it before :class:`LeRobotAdapter` in the bases and
+    set ``sdpa_host`` to the function that switches a policy to SDPA."""
+
+    host_label: str = "this policy"
+    #: ``policy -> None``: switch a (unwrapped) policy's attention to SDPA.
+    sdpa_host: Callable[[Any], Any]
+
+    def __init__(self, layers: list[int] | None = None, *, attention: str = "sdpa") -> None:
+        if attention not in HOST_KERNELS:
+            raise HostAttentionError(f"attention={attention!r} is not a host kernel afp can give {self.host_label}; "
+                                     f"use one of {HOST_KERNELS}")
+        super().__init__(layers)  # type: ignore[call-arg]
+        self.attention = attention
+
+    def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> Any:
+        return self._host(super().build_policy(dataset_meta, overrides))  # type: ignore[misc]
+
+    def load_policy(self, path: str, dataset_meta: Any | None = None, **options: Any) -> Any:
+        return self._host(super().load_policy(path, dataset_meta, **options))  # type: ignore[misc]
+
+    def _host(self, policy: Any) -> Any:
+        if self.attention == "sdpa":
+            self.sdpa_host(unwrap_policy(policy))
+        return policy
+
+
 class LeRobotAdapter(AdapterBase):
     """Protocol-v2 base for LeRobot policies; subclasses set ``name``/``policy_type`` and write the grid and capture.
 

@@ -34,21 +34,13 @@ from afp.kit import (
     AttentionRecord,
     ImageFit,
     TokenGrid,
-    UserError,
     ViewGrid,
     recording,
     unwrap_policy,
 )
-from afp.kit.lerobot import LeRobotAdapter, config_flags
+from afp.kit.lerobot import LeRobotAdapter, SdpaHost, config_flags
 from afp.kit.paligemma import centred_resolution_fit, siglip_tokens_per_side, trained_joint_layers
 from afp_adapters.pi05.capture import host_attention, pi05_recorder, use_sdpa
-
-#: Host attention kernels the adapter can give a policy it builds or loads.
-ATTENTION = ("sdpa", "eager")
-
-
-class HostAttentionError(UserError, ValueError):
-    """An ``attention=`` option the adapter does not know."""
 
 
 class _Name(str):
@@ -58,7 +50,7 @@ class _Name(str):
         return self
 
 
-class PI05Adapter(LeRobotAdapter):
+class PI05Adapter(SdpaHost, LeRobotAdapter):
     """AFP adapter for ``lerobot.policies.pi05.PI05Policy``.
 
     ``build_policy(meta, {"tiny": True, ...})`` builds an offline tiny pi0.5 (see :mod:`afp_adapters.pi05.tiny`);
@@ -69,24 +61,8 @@ class PI05Adapter(LeRobotAdapter):
     name = "pi05"
     policy_type = "pi05"
 
-    def __init__(self, layers: list[int] | None = None, *, attention: str = "sdpa") -> None:
-        """``attention``: the host kernel for policies this adapter builds or loads (``"sdpa"``, or lerobot's
-        ``"eager"``); the same for direct and AFP runs, so their comparison is fair."""
-        if attention not in ATTENTION:
-            raise HostAttentionError(f"attention={attention!r} is not a host kernel afp can give pi0.5; use one of {ATTENTION}")
-        super().__init__(layers)
-        self.attention = attention
-
-    def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
-        return self._host(super().build_policy(dataset_meta, overrides))
-
-    def load_policy(self, path: str, dataset_meta: Any | None = None, **options: Any) -> nn.Module:
-        return self._host(super().load_policy(path, dataset_meta, **options))
-
-    def _host(self, policy: nn.Module) -> nn.Module:
-        if self.attention == "sdpa":
-            use_sdpa(unwrap_policy(policy))
-        return policy
+    host_label = "pi0.5"
+    sdpa_host = staticmethod(use_sdpa)
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides, tiny_spec_from

@@ -37,13 +37,12 @@ from afp.kit import (
     AttentionRecord,
     ImageFit,
     TokenGrid,
-    UserError,
     ViewGrid,
     recording,
     requires_grad_any,
     unwrap_policy,
 )
-from afp.kit.lerobot import LeRobotAdapter, config_flags
+from afp.kit.lerobot import LeRobotAdapter, SdpaHost, config_flags
 from afp_adapters.smolvla.capture import (
     expert_layers,
     host_attention,
@@ -52,15 +51,8 @@ from afp_adapters.smolvla.capture import (
     vlm_with_expert,
 )
 
-#: Host attention kernels the adapter can give a policy it builds or loads.
-ATTENTION = ("sdpa", "eager")
 
-
-class HostAttentionError(UserError, ValueError):
-    """An ``attention=`` option the adapter does not know."""
-
-
-class SmolVLAAdapter(LeRobotAdapter):
+class SmolVLAAdapter(SdpaHost, LeRobotAdapter):
     """AFP adapter for ``lerobot.policies.smolvla.SmolVLAPolicy``.
 
     ``build_policy(meta, {"tiny": True, ...})`` builds an offline tiny SmolVLA (see
@@ -71,24 +63,8 @@ class SmolVLAAdapter(LeRobotAdapter):
     name = "smolvla"
     policy_type = "smolvla"
 
-    def __init__(self, layers: list[int] | None = None, *, attention: str = "sdpa") -> None:
-        """``attention``: the host kernel for policies this adapter builds or loads (``"sdpa"``, or lerobot's
-        ``"eager"``); the same for direct and AFP runs, so their comparison is fair."""
-        if attention not in ATTENTION:
-            raise HostAttentionError(f"attention={attention!r} is not a host kernel afp can give SmolVLA; use one of {ATTENTION}")
-        super().__init__(layers)
-        self.attention = attention
-
-    def build_policy(self, dataset_meta: Any, overrides: Mapping[str, Any] | None = None) -> nn.Module:
-        return self._host(super().build_policy(dataset_meta, overrides))
-
-    def load_policy(self, path: str, dataset_meta: Any | None = None, **options: Any) -> nn.Module:
-        return self._host(super().load_policy(path, dataset_meta, **options))
-
-    def _host(self, policy: nn.Module) -> nn.Module:
-        if self.attention == "sdpa":
-            use_sdpa(unwrap_policy(policy))
-        return policy
+    host_label = "SmolVLA"
+    sdpa_host = staticmethod(use_sdpa)
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         from afp_adapters.smolvla.tiny import tiny_smolvla_overrides, tiny_spec_from
