@@ -34,6 +34,21 @@ def default_out(source: Path) -> Path:
     return source.resolve().parent / "afp_annotations"
 
 
+def check_writable(path: Path, what: str) -> None:
+    """Refuse, before any server starts, an output path that could never be written (nothing is created)."""
+    import os
+
+    from afp.atomic import UnwritableError
+
+    p = path
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir():
+        raise UnwritableError(f"{what} {path}: {p} is a file, not a folder; choose another {what}")
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise UnwritableError(f"{what} {path}: {p} is not writable; fix its permissions or choose another {what}")
+
+
 def create_app(opts: LaunchOptions) -> AnnotateApp:
     """Build the backends once, then an app that opens sessions (LeRobot: per chosen episode and camera).
 
@@ -45,6 +60,9 @@ def create_app(opts: LaunchOptions) -> AnnotateApp:
         raise SourceError(f"{src} does not exist (expected a folder of frames, a video file or a LeRobot dataset)")
     src = src.resolve()
     out = (opts.out or default_out(src)).expanduser().resolve()
+    check_writable(out, "--out")
+    if opts.mask_store:
+        check_writable(Path(opts.mask_store).expanduser(), "--mask-store")
     segmenter = make_segmenter(opts.segmenter, checkpoint=opts.sam2_checkpoint)
     ckpt = opts.propagator_checkpoint or (opts.sam2_checkpoint if opts.propagator == "sam2-video" else None)
     propagator = make_propagator(opts.propagator, segmenter, checkpoint=ckpt)

@@ -61,7 +61,10 @@ def annotate(
     try:
         server = make_server(web, host=host, port=port)
     except OSError as e:
-        raise UserError(f"cannot listen on {host}:{port}: {e.strerror or e} (try --port 0)") from e
+        import errno
+
+        fix = "another --port, or --port 0 for a free one" if e.errno == errno.EADDRINUSE else "check --host"
+        raise UserError(f"cannot listen on {host}:{port}: {e.strerror or e} ({fix})") from e
     if host not in ("127.0.0.1", "localhost", "::1"):
         typer.echo(f"warning: listening on {host}: anyone who can reach this machine can read these frames and masks",
                    err=True)
