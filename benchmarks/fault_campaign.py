@@ -492,6 +492,36 @@ def campaign(args: argparse.Namespace) -> dict:
     return result
 
 
+def load_run(path: Path) -> dict:
+    """A campaign's ``--json`` file, or its printed output (one JSON line per kill and per case) when the
+    campaign was stopped before it could write the file; the counts are then recomputed from the lines."""
+    text = path.read_text()
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        pass
+    kills, cases, wall, target = [], [], None, path.stem
+    for line in text.splitlines():
+        if line.startswith("reference:"):
+            wall = float(line.split()[1])
+        if not line.startswith("{"):
+            continue
+        row = json.loads(line)
+        if "kill_at_s" in row and not row["finished_before_kill"]:
+            kills.append(row)
+        elif "difference" in row:
+            cases.append(row)
+        elif "target" in row:
+            return {"summary": row, "kills": kills, "cases": cases}
+    done = {c["case"] for c in cases}
+    kills = [k for k in kills if k["case"] in done]  # a case cut off before its resume has no outcome
+    summary = {"target": target, "reference_wall_s": wall, "kills": len(kills), "cases": len(cases),
+               "aimed": sum(k["aimed"] for k in kills), "with_temporary_at_kill": sum(bool(k["temporary_at_kill"]) for k in kills),
+               "identical_cases": sum(c["identical"] for c in cases), "kills_in_identical_cases": sum(k["identical"] for k in kills),
+               "temporaries_at_end": sum(bool(c["temporaries_at_end"]) for c in cases), "stopped_early": True}
+    return {"summary": summary, "kills": kills, "cases": cases}
+
+
 def figure(path: Path, files: list[Path]) -> None:
     """One row per campaign: each kill at its moment as a fraction of the reference run, coloured by outcome."""
     import matplotlib
@@ -499,7 +529,7 @@ def figure(path: Path, files: list[Path]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs = [json.loads(f.read_text()) for f in files]
+    runs = [load_run(f) for f in files]
     fig, ax = plt.subplots(figsize=(9, 0.7 + 0.7 * len(runs)))
     styles = {(True, False): ("#2a9d8f", "o", "identical, uniform moment"),
               (True, True): ("#264653", "D", "identical, a temporary existed at the kill"),
@@ -515,7 +545,7 @@ def figure(path: Path, files: list[Path]) -> None:
             ax.scatter(k["kill_at_s"] / wall, row + jit.uniform(-0.18, 0.18), c=color, marker=marker, s=36,
                        label=None if label in seen else label, edgecolors="none")
             seen.add(label)
-        labels.append(f"{s['target']}\n{s['kills_in_identical_cases']}/{s['kills']} identical")
+        labels.append(f"{s.get('label', s['target'])}\n{s['kills_in_identical_cases']}/{s['kills']} identical")
     ax.set_yticks(range(len(runs)), labels)
     ax.set_ylim(-0.6, len(runs) - 0.4)
     ax.set_xlabel("kill moment: seconds into that invocation / the uninterrupted run's wall time")
