@@ -530,7 +530,7 @@ def figure(path: Path, files: list[Path]) -> None:
     import matplotlib.pyplot as plt
 
     runs = [load_run(f) for f in files]
-    fig, ax = plt.subplots(figsize=(9, 0.7 + 0.7 * len(runs)))
+    fig, ax = plt.subplots(figsize=(9, 1.6 + 0.75 * len(runs)))
     styles = {(True, False): ("#2a9d8f", "o", "identical, uniform moment"),
               (True, True): ("#264653", "D", "identical, a temporary existed at the kill"),
               (False, False): ("#e63946", "X", "NOT identical"), (False, True): ("#e63946", "X", "NOT identical")}
@@ -550,9 +550,9 @@ def figure(path: Path, files: list[Path]) -> None:
     ax.set_ylim(-0.6, len(runs) - 0.4)
     ax.set_xlabel("kill moment: seconds into that invocation / the uninterrupted run's wall time")
     ax.set_title("SIGKILL then resume: final result vs the uninterrupted run")
-    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.35 - 0.05 * len(runs)), ncol=3, fontsize=8, frameon=False)
     ax.grid(axis="x", alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    fig.legend(loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.savefig(path, dpi=120)
     print(f"wrote {path}")
 
