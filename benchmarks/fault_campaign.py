@@ -329,6 +329,10 @@ class Forked:
                 sys.stdout.flush()
                 sys.stderr.flush()
                 os._exit(code)
+        try:
+            os.setpgid(self.pid, self.pid)  # also from this side: no kill may find the group not yet made
+        except OSError:  # the child already did it (or has exited)
+            pass
         os.close(fd)
         self.returncode: int | None = None
 
