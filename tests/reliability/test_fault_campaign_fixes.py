@@ -23,6 +23,7 @@ from afp.mask_store import MaskStore
 TINY = {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "chunk_size": 4, "n_action_steps": 4}
 
 
+@pytest.mark.slow
 def test_a_kill_inside_the_first_checkpoint_save_does_not_block_the_rerun(tmp_path: Path, toy_dataset: Path) -> None:
     cfg = demo_config(True, {"policy": {"steps": 2, "batch_size": 2, "log_every": 1, "overrides": TINY}})
     paths = DemoPaths(tmp_path / "demo")
@@ -38,10 +39,11 @@ def test_a_kill_inside_the_first_checkpoint_save_does_not_block_the_rerun(tmp_pa
     assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_a_kill_inside_the_masker_checkpoint_save_does_not_block_the_rerun(tmp_path: Path, toy_dataset: Path) -> None:
     from afp.demo.pipeline import _masker_train_stage
 
-    cfg = demo_config(True, {"masker": {"max_steps": 1, "batch_size": 1, "text_encoder": "hashing"}})
+    cfg = demo_config(True, {"data": {"size": 32}, "masker": {"max_steps": 1, "batch_size": 1, "text_encoder": "hashing"}})
     paths = DemoPaths(tmp_path / "demo")
     paths.masker_set.parent.mkdir(parents=True)
     os.symlink(toy_dataset, paths.masker_set)
