@@ -535,8 +535,8 @@ def figure(path: Path, files: list[Path]) -> None:
 
     runs = [load_run(f) for f in files]
     fig, ax = plt.subplots(figsize=(9, 1.6 + 0.75 * len(runs)))
-    styles = {(True, False): ("#2a9d8f", "o", "identical, uniform moment"),
-              (True, True): ("#264653", "D", "identical, a temporary existed at the kill"),
+    styles = {(True, False): ("#2a9d8f", "o", "identical; nothing being written at the kill"),
+              (True, True): ("#264653", "D", "identical; a temporary or dataset being written at the kill"),
               (False, False): ("#e63946", "X", "NOT identical"), (False, True): ("#e63946", "X", "NOT identical")}
     seen: set[str] = set()
     labels = []
