@@ -83,6 +83,19 @@ def _percentile(boot: np.ndarray, level: float) -> tuple[float, float]:
     return float(np.quantile(boot, a)), float(np.quantile(boot, 1 - a))
 
 
+def _fill_bootstrap_mean(out: dict[str, Any], x: np.ndarray, *, level: float, n_boot: int,
+                         seed: int) -> dict[str, Any]:
+    """Put ``x``'s mean and its resampled interval into ``out`` (one value: the interval is that point)."""
+    out["mean"] = float(x.mean())
+    if x.size == 1:
+        out["lo"] = out["hi"] = out["mean"]
+        return out
+    rng = np.random.default_rng(seed)
+    boot = x[rng.integers(0, x.size, size=(n_boot, x.size))].mean(axis=1)
+    out["lo"], out["hi"] = _percentile(boot, level)
+    return out
+
+
 def episode_bootstrap(values: Sequence[float], episodes: Sequence[Any], *, level: float = 0.95, n_boot: int = N_BOOT,
                       seed: int = 0) -> dict[str, Any]:
     """Mean over episodes of each episode's mean, with a percentile-bootstrap interval resampling episodes.
@@ -99,15 +112,7 @@ def episode_bootstrap(values: Sequence[float], episodes: Sequence[Any], *, level
                            "n_excluded": int(arr.size - n), "episodes": len(per), "method": "episode bootstrap"}
     if not per:
         return out
-    m = np.asarray(list(per.values()))
-    out["mean"] = float(m.mean())
-    if m.size == 1:
-        out["lo"] = out["hi"] = out["mean"]
-        return out
-    rng = np.random.default_rng(seed)
-    boot = m[rng.integers(0, m.size, size=(n_boot, m.size))].mean(axis=1)
-    out["lo"], out["hi"] = _percentile(boot, level)
-    return out
+    return _fill_bootstrap_mean(out, np.asarray(list(per.values())), level=level, n_boot=n_boot, seed=seed)
 
 
 def paired_bootstrap(a: dict[Any, float], b: dict[Any, float], *, level: float = 0.95, n_boot: int = N_BOOT,
@@ -123,14 +128,7 @@ def paired_bootstrap(a: dict[Any, float], b: dict[Any, float], *, level: float =
     if not keys:
         return out
     d = np.asarray([float(b[k]) - float(a[k]) for k in keys])
-    out["mean"] = float(d.mean())
-    if d.size == 1:
-        out["lo"] = out["hi"] = out["mean"]
-        return out
-    rng = np.random.default_rng(seed)
-    boot = d[rng.integers(0, d.size, size=(n_boot, d.size))].mean(axis=1)
-    out["lo"], out["hi"] = _percentile(boot, level)
-    return out
+    return _fill_bootstrap_mean(out, d, level=level, n_boot=n_boot, seed=seed)
 
 
 def mcnemar_exact(only_a: int, only_b: int) -> float:
