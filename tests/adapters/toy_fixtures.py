@@ -15,6 +15,7 @@ from typing import Any, Callable, Iterator
 
 import pytest
 import torch
+from torch_threads import one_torch_thread
 
 
 @functools.lru_cache(maxsize=None)
@@ -70,9 +71,5 @@ class SeededToy:
 def one_thread() -> Iterator[None]:
     """Tiny models run fastest on one intra-op thread; on a loaded 2-core box, two threads spin-wait and
     can be 100x slower. Restored afterwards so other tests keep their setting."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         yield
-    finally:
-        torch.set_num_threads(n)

@@ -9,17 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-import torch
+from torch_threads import _one_thread  # noqa: F401 (autouse fixture: every masker test)
 
 from afp.masker.synthetic import write_lerobot, write_paper_layout
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

@@ -17,20 +17,13 @@ import pytest
 import torch
 from bad_input_helpers import copy_dataset, one_error, one_error_unchanged, runner, tree, truncate
 from safetensors.torch import load_file, save_file
+from torch_threads import _one_thread  # noqa: F401 (autouse fixture)
 
 from afp.cli.main import app
 from afp.masker.synthetic import write_lerobot
 
 MASKER = ["--preset", "small", "--text-encoder", "hashing", "--batch-size", "2", "--no-progress",
           "--set", "model.num_frames=2", "--set", "data.short_side=32", "--set", "data.val_fraction=0.25"]
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

@@ -12,17 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 from bad_input_helpers import TINY_ACT, copy_dataset, one_error, one_error_unchanged, sets, tree, truncate
+from torch_threads import _one_thread  # noqa: F401 (autouse fixture)
 
 from afp.mask_store import MaskStore
 from afp.masker.synthetic import write_lerobot
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

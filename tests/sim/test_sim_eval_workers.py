@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from torch_threads import _one_thread  # noqa: F401 (autouse fixture)
 from typer.testing import CliRunner
 
 from afp.cli.sim import app
@@ -19,17 +20,9 @@ CAMS = ("agentview", "robot0_eye_in_hand")
 SIZE = 48
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Workers run one torch thread; the serial run here does too, so even the last float bits agree.
-
-    (With a different thread count the policy's reductions may round differently: the per-episode
-    outcomes agree, the frames of a long rollout may then differ by a pixel level.)
-    """
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+# Workers run one torch thread; the serial run here does too (the autouse _one_thread), so even the last
+# float bits agree. (With a different thread count the policy's reductions may round differently: the
+# per-episode outcomes agree, the frames of a long rollout may then differ by a pixel level.)
 
 
 @pytest.fixture(scope="module")
