@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from afp.cli.options import out_option, set_option
+from afp.cli.staged import run_staged
 from afp.errors import UserError
 
 
@@ -40,11 +41,7 @@ def demo_cmd(
 
     from afp.demo.pipeline import run_demo
 
-    try:
-        result = run_demo(cfg, out, fresh=fresh, log=lambda m: console.print(f"[bold cyan]demo[/] {m}", highlight=False))
-    except KeyboardInterrupt:
-        err.print(f"interrupted; finished stages are kept in {out}. Run the same command again to resume.")
-        raise typer.Exit(130)
+    result = run_staged("demo", run_demo, cfg, out, fresh=fresh, console=console, err=err)
     rows = result["headline"]
     table = Table(title=f"afp demo ({cfg.preset}): direct vs AFP on {cfg.data.task}, 95% intervals")
     table.add_column("metric")

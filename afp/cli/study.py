@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from afp.cli.options import out_option, set_option
+from afp.cli.staged import run_staged
 
 
 def study_cmd(
@@ -48,11 +49,7 @@ def study_cmd(
 
     from afp.study.pipeline import run_study
 
-    try:
-        result = run_study(cfg, out, fresh=fresh, log=lambda m: console.print(f"[bold cyan]study[/] {m}", highlight=False))
-    except KeyboardInterrupt:
-        err.print(f"interrupted; finished stages are kept in {out}. Run the same command again to resume.")
-        raise typer.Exit(130)
+    result = run_staged("study", run_study, cfg, out, fresh=fresh, console=console, err=err)
     table = Table(title=f"afp study ({cfg.preset}) on {cfg.data.task}: final step, 95% intervals over held-out episodes")
     cols = ["arm", "masks", "mode", "lambda", "Soft-IoU OOD", "action error OOD", "gap OOD-ID"]
     for c in cols:
