@@ -213,6 +213,22 @@ def _table(rows: list[dict[str, Any]]) -> str:
     return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
 
 
+
+def page_start(title: str, heading: str, result: dict[str, Any], quick_note: str) -> list[str]:
+    """The report page's opening parts: head with :data:`CSS`, heading, and ``quick_note`` in the --quick banner."""
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{title}</title><style>{CSS}</style></head><body>",
+             f"<h1>{heading}</h1>"]
+    if result["config"]["preset"] == "quick":
+        parts.append(f"<p class='quick'><b>--quick run</b>: {quick_note}</p>")
+    return parts
+
+
+def write_report(out: Path, result: dict[str, Any], render: Any) -> dict[str, Any]:
+    """``report.json`` (every number) and ``render(result)`` as ``report.html`` in ``out``, each written atomically."""
+    atomic_write_text(out / "report.json", json.dumps(result, indent=2, default=str))
+    atomic_write_text(out / "report.html", render(result))
+    return result
+
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;max-width:1250px;margin:2em auto;padding:0 1em;color:#222}
 h1{font-size:1.6em} h2{margin-top:1.8em;border-bottom:1px solid #ddd;padding-bottom:.2em}
@@ -257,18 +273,14 @@ def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
     result["splits"] = split_rows(result)
     result["contrasts"] = contrasts(result)
     result["verdicts"] = verdicts(result)
-    atomic_write_text(paths.out / "report.json", json.dumps(result, indent=2, default=str))
-    atomic_write_text(paths.out / "report.html", render_html(result))
-    return result
+    return write_report(paths.out, result, render_html)
 
 
 def render_html(result: dict[str, Any]) -> str:
     c = result["config"]
-    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>afp demo report</title><style>{CSS}</style></head><body>",
-             "<h1>afp demo: does AFP reduce shortcut learning here?</h1>"]
-    if c["preset"] == "quick":
-        parts.append("<p class='quick'><b>--quick run</b>: a handful of episodes and optimiser steps. It checks that the "
-                     "pipeline runs end to end; its numbers say nothing about AFP.</p>")
+    parts = page_start("afp demo report", "afp demo: does AFP reduce shortcut learning here?", result,
+                       "a handful of episodes and optimiser steps. It checks that the pipeline runs end to end; "
+                       "its numbers say nothing about AFP.")
     parts.append("<h2>Headline: direct vs AFP</h2>" + _table(result["headline"]))
     parts.append("<p class='note'>Soft-IoU (higher is better) and EMD in token cells (lower is better) against ground-truth "
                  "masks (objects + robot; 'object': the task objects alone) on held-out frames: mean [95% interval, bootstrap over episodes]. "

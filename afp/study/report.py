@@ -8,12 +8,10 @@ error (ID, OOD) of the policy saved every ``eval_every`` steps, and the training
 from __future__ import annotations
 
 import html
-import json
 from pathlib import Path
 from typing import Any
 
-from afp.atomic import atomic_write_text
-from afp.demo.report import CSS, _fmt_ci, _fmt_rate, _img, _table
+from afp.demo.report import _fmt_ci, _fmt_rate, _img, _table, page_start, write_report
 
 
 def _final(arm: dict[str, Any]) -> dict[str, Any]:
@@ -158,18 +156,13 @@ def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
     result["verdicts"] = verdicts(result)
     result["figures"] = {"convergence": str(convergence_figure(result, paths.figures / "convergence.png")),
                          "arms": str(arms_figure(result, paths.figures / "arms.png"))}
-    atomic_write_text(paths.out / "report.json", json.dumps(result, indent=2, default=str))
-    atomic_write_text(paths.out / "report.html", render_html(result))
-    return result
+    return write_report(paths.out, result, render_html)
 
 
 def render_html(result: dict[str, Any]) -> str:
     c = result["config"]
-    p = [f"<!doctype html><html><head><meta charset='utf-8'><title>afp study report</title><style>{CSS}</style></head><body>",
-         "<h1>afp study: mask source, loss design, convergence</h1>"]
-    if c["preset"] == "quick":
-        p.append("<p class='quick'><b>--quick run</b>: a few steps and episodes; it checks that the study runs end to end, "
-                 "its numbers say nothing about AFP.</p>")
+    p = page_start("afp study report", "afp study: mask source, loss design, convergence", result,
+                   "a few steps and episodes; it checks that the study runs end to end, its numbers say nothing about AFP.")
     p.append("<h2>Arms</h2>" + _table(result["table"]))
     p.append("<p class='note'>Every arm: the same data, seed, batches and budget; one change each. Intervals: 95% bootstrap "
              f"over held-out episodes ({c['data']['diag_episodes']} per setting), paired against the reference arm "
