@@ -214,8 +214,7 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
     once, so its backward passes carry unnormalised sums (action loss x weight, L_AFP x kept) and the
     normalisation enters the PCGrad coefficients once all counts are known.
     """
-    from afp.mask_store import mask_feature_key
-    from afp.trainer import TrainingError, _grounding_loss, _unique
+    from afp.trainer import TrainingError, _agree, _agreed_stats, _micro_forward, _unique
 
     active, measured = cfg.afp.active, cfg.afp.measured
     mode = cfg.afp.mode
@@ -227,25 +226,7 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
     acc_afp: list | None = None
     pending: tuple[Any, Any, float] | None = None
     for m, (raw, idx) in enumerate(zip(micro, indices)):
-        masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
-        batch = adapter.preprocess(policy, raw)
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
-            out = adapter.forward(policy, batch, capture=measured)
-        act = float(out.action_loss.detach())
-        if not math.isfinite(act):
-            local[6] += 1
-        weight = float(out.info.get("loss_weight", len(idx)))
-        local[0] += act * weight
-        local[7] += weight
-        gl = _grounding_loss(cfg, out, masks) if measured else None
-        if gl is not None:
-            local[1] += gl.item() * gl.n_used
-            local[2] += gl.n_used
-            local[3] += gl.n_empty_mask
-            local[4] += gl.n_zero_attention
-        for key, v in out.info.items():
-            if isinstance(v, (int, float)):
-                info[f"info.{key}"] = info.get(f"info.{key}", 0.0) + float(v) / k
+        out, gl, weight = _micro_forward(adapter, policy, raw, len(idx), cameras, cfg, device, local, info, k)
         last = m == k - 1
         if k == 1:
             pending = (out, gl, weight)
@@ -255,16 +236,12 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
         else:
             _is_last_backward(policy, last)
             (out.action_loss * weight).backward()  # FSDP accumulates into the sharded p.grad
-    local[5] = float(stop.signum is not None)
-    agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+    agreed = _agree(ctx, local, stop, device)
     if agreed[6] > 0:
         raise TrainingError(f"step {step}: the action loss is not finite on {int(agreed[6])} micro-batch(es) "
                             "across processes; stopping (last checkpoint kept)")
     kept_total, w_total = agreed[2], agreed[7]
-    stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
-    if measured:
-        stats.update(afp_loss=agreed[1] / kept_total if kept_total > 0 else 0.0, empty_masks=agreed[3],
-                     zero_attention=agreed[4])
+    stats = _agreed_stats(agreed, measured)
     ka, kf = 1.0 / w_total, (1.0 / kept_total if kept_total > 0 else 0.0)
     if pending is not None:
         out, gl, weight = pending

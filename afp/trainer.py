@@ -583,6 +583,50 @@ def _accumulate(acc: list | None, grads: list) -> list:
     return [g if a is None else a if g is None else a + g for a, g in zip(acc, grads)]
 
 
+def _micro_forward(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], n_local: int, cameras: list[str],
+                   cfg: FinetuneConfig, device: torch.device, local: list[float], info: dict[str, float],
+                   n_micro: int) -> tuple[Any, Any, float]:
+    """Forward one micro-batch and add it to the step's ``local`` sums (layout: see :func:`_train_step`) and to
+    ``info``'s means over the ``n_micro`` micro-batches; returns the output, grounding loss (``None`` unless
+    measured) and action-loss weight. Shared by the DDP/one-process step and the FSDP step (afp.fsdp)."""
+    masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
+    batch = adapter.preprocess(policy, raw)
+    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
+        out = adapter.forward(policy, batch, capture=cfg.afp.measured)
+    act = float(out.action_loss.detach())
+    if not math.isfinite(act):
+        local[6] += 1
+    weight = float(out.info.get("loss_weight", n_local))
+    local[0] += act * weight
+    local[7] += weight
+    gl = _grounding_loss(cfg, out, masks) if cfg.afp.measured else None  # monitored only when not active
+    if gl is not None:
+        local[1] += gl.item() * gl.n_used
+        local[2] += gl.n_used
+        local[3] += gl.n_empty_mask
+        local[4] += gl.n_zero_attention
+    for k, v in out.info.items():
+        if isinstance(v, (int, float)):
+            info[f"info.{k}"] = info.get(f"info.{k}", 0.0) + float(v) / n_micro
+    return out, gl, weight
+
+
+def _agree(ctx: DistContext, local: list[float], stop: "_StopSignals", device: torch.device) -> list[float]:
+    """Sum the step's ``local`` counts over ranks (this rank's stop request in slot 5): one all-reduce per step."""
+    local[5] = float(stop.signum is not None)
+    return ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+
+
+def _agreed_stats(agreed: list[float], measured: bool) -> dict[str, float]:
+    """The step's logged losses from the agreed sums: action loss per weight, L_AFP per kept sample."""
+    kept_total, w_total = agreed[2], agreed[7]
+    stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
+    if measured:
+        stats.update(afp_loss=agreed[1] / kept_total if kept_total > 0 else 0.0, empty_masks=agreed[3],
+                     zero_attention=agreed[4])
+    return stats
+
+
 def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any]], indices: list[list[int]],
                 cameras: list[str],
                 cfg: FinetuneConfig, named: list, params: list, optimizer: torch.optim.Optimizer, scheduler: Any,
@@ -612,26 +656,8 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
     kept: list[tuple[Any, Any, int]] = []  # K=1: (out, grounding loss, local samples) for after the agreement
     for raw, idx in zip(micro, indices):
         n_local = len(idx)
-        masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
-        batch = adapter.preprocess(policy, raw)
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
-            out = adapter.forward(policy, batch, capture=measured)
-        act = float(out.action_loss.detach())
-        if not math.isfinite(act):
-            local[6] += 1
-        weight = float(out.info.get("loss_weight", n_local))
+        out, gl, weight = _micro_forward(adapter, policy, raw, n_local, cameras, cfg, device, local, info, len(micro))
         weights.append(weight)
-        local[0] += act * weight
-        local[7] += weight
-        gl = _grounding_loss(cfg, out, masks) if measured else None  # monitored only when not active
-        if gl is not None:
-            local[1] += gl.item() * gl.n_used
-            local[2] += gl.n_used
-            local[3] += gl.n_empty_mask
-            local[4] += gl.n_zero_attention
-        for k, v in out.info.items():
-            if isinstance(v, (int, float)):
-                info[f"info.{k}"] = info.get(f"info.{k}", 0.0) + float(v) / len(micro)
         if not accum:
             kept.append((out, gl, n_local))
         elif active:  # sums over samples now (the graph is freed); normalised once all counts are known
@@ -640,8 +666,7 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
             acc_act, acc_afp = _accumulate(acc_act, ga), _accumulate(acc_afp, gf)
         else:
             kept.append((out, gl, n_local))
-    local[5] = float(stop.signum is not None)
-    agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+    agreed = _agree(ctx, local, stop, device)
     agreed_stop = agreed[5] > 0
     if agreed[6] > 0:
         where = " across processes" if ctx.active else ""
@@ -650,10 +675,7 @@ def _train_step(adapter: Any, policy: torch.nn.Module, micro: list[dict[str, Any
     if active and not math.isfinite(agreed[1]):
         raise NonFiniteStep(f"step {step + 1}: L_AFP is not finite", agreed_stop)
     kept_total, w_total = agreed[2], agreed[7]
-    stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
-    if measured:
-        stats.update(afp_loss=agreed[1] / kept_total if kept_total > 0 else 0.0, empty_masks=agreed[3],
-                     zero_attention=agreed[4])
+    stats = _agreed_stats(agreed, measured)
     if accum and not active:
         for (out, _, _), weight in zip(kept, weights):
             (out.action_loss * (weight / w_total)).backward()
