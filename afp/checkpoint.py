@@ -274,6 +274,31 @@ def _load_st(path: Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"checkpoint file {path} is corrupt: {e}") from e
 
 
+def check_fingerprint(path: Path, state: dict[str, Any], fp: str) -> None:
+    """Refuse a checkpoint made for another adapter or set of trainable parameters (replicated and FSDP alike)."""
+    if state.get("fingerprint") != fp:
+        raise CheckpointError(
+            f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
+            f"parameters (fingerprint {state.get('fingerprint')} != {fp})"
+        )
+
+
+def restore_rank_rng(rng_t: dict[str, torch.Tensor], state: dict[str, Any], rank: int) -> None:
+    """Set this rank's RNG streams from the checkpoint's ``rng.safetensors`` (rank 0 unprefixed, others ``rankN.``)."""
+    if rank == 0:
+        _set_rng_state({k: v for k, v in rng_t.items() if not k.startswith("rank")}, state["rng"])
+    else:
+        prefix = f"rank{rank}."
+        _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
+                       state["rng_ranks"][rank - 1])
+
+
+def resumed_state(state: dict[str, Any], fp: str, saved_world: int) -> TrainState:
+    """What a resume goes on from: the saved step, config and extras."""
+    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}),
+                      world_size=saved_world)
+
+
 def load_checkpoint(
     path: Path,
     *,
@@ -296,11 +321,7 @@ def load_checkpoint(
     if state.get("strategy", "replicated") != "replicated":  # afp.fsdp writes "fsdp" (sharded state in dcp/)
         raise CheckpointError(f"checkpoint {path} holds {state['strategy']}-sharded state: resume with --set fsdp=true")
     saved_world = int(state.get("world_size", 1))
-    if state.get("fingerprint") != fp:
-        raise CheckpointError(
-            f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
-            f"parameters (fingerprint {state.get('fingerprint')} != {fp})"
-        )
+    check_fingerprint(path, state, fp)
     weights = _load_st(path / "trainable.safetensors")
     params = dict(named_params)
     if set(weights) != set(params):
@@ -321,11 +342,6 @@ def load_checkpoint(
         scheduler.load_state_dict(state["scheduler"])
     if saved_world != world_size:
         pass  # the streams belong to another split; the trainer re-seeds each step (afp.trainer.step_seed)
-    elif rank == 0:
-        _set_rng_state({k: v for k, v in rng_t.items() if not k.startswith("rank")}, state["rng"])
     else:
-        prefix = f"rank{rank}."
-        _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
-                       state["rng_ranks"][rank - 1])
-    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}),
-                      world_size=saved_world)
+        restore_rank_rng(rng_t, state, rank)
+    return resumed_state(state, fp, saved_world)

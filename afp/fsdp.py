@@ -49,9 +49,11 @@ from afp.checkpoint import (
     VERSION,
     CheckpointError,
     TrainState,
-    _set_rng_state,
     _step_dirs,
     _step_of,
+    check_fingerprint,
+    restore_rank_rng,
+    resumed_state,
     rng_state,
     verify_checkpoint,
 )
@@ -370,10 +372,7 @@ def load_checkpoint(path: Path, *, policy: nn.Module, named: list, optimizer: to
             f"checkpoint {path} was written by {saved_world} process(es) but this run has {world}: it holds one "
             f"RNG state per process, so resume with {saved_world} process(es) "
             f"(torchrun --nproc-per-node {saved_world}, same --batch-size)")
-    if state.get("fingerprint") != fp:
-        raise CheckpointError(
-            f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
-            f"parameters (fingerprint {state.get('fingerprint')} != {fp})")
+    check_fingerprint(path, state, fp)
     sd = _sharded_state(policy, named, optimizer)
     try:
         with torch.no_grad():
@@ -384,14 +383,8 @@ def load_checkpoint(path: Path, *, policy: nn.Module, named: list, optimizer: to
     if scheduler is not None and state.get("scheduler") is not None:
         scheduler.load_state_dict(state["scheduler"])
     rng_t = load_file(str(path / RNG_FILE))
-    if rank == 0:
-        _set_rng_state({k: v for k, v in rng_t.items() if not k.startswith("rank")}, state["rng"])
-    else:
-        prefix = f"rank{rank}."
-        _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
-                       state["rng_ranks"][rank - 1])
-    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}),
-                      world_size=saved_world)
+    restore_rank_rng(rng_t, state, rank)
+    return resumed_state(state, fp, saved_world)
 
 
 # -- the final policy -------------------------------------------------------------------------------------
