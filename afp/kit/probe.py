@@ -317,6 +317,17 @@ def _mean_over_valid_rows(img: torch.Tensor, valid_rows: torch.Tensor) -> torch.
     return torch.einsum("bhrn,br->bn", img, weight) / (h * n_valid).unsqueeze(-1)
 
 
+def _open_keyless_rows(keep: torch.Tensor | None, b: int, h: int, n_rows: int, lk: int, device: torch.device
+                       ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor]:
+    """``(keep, row_ok, valid_rows)``: a row with no allowed key has no distribution, so it may see every key
+    (``keep`` widened; its output is zeroed through ``row_ok [B, H, R]``, no NaN) and is not a valid row
+    (``valid_rows [B, R]``: allowed keys in every head). Without a mask every row is valid."""
+    if keep is None:
+        return None, None, torch.ones(b, n_rows, dtype=torch.bool, device=device)
+    row_ok = torch.broadcast_to(keep, (b, h, n_rows, lk)).any(dim=-1)  # [B, H, R]
+    return keep | ~row_ok[..., None], row_ok, row_ok.all(dim=1)
+
+
 def sdpa_probe_attention(
     q: torch.Tensor,
     k: torch.Tensor,
@@ -344,20 +355,14 @@ def sdpa_probe_attention(
     q_sel, keep, bias = _select_rows_and_mask(q, k, query_rows, mask, rows_already_selected)
     n_rows = q_sel.shape[2]
     attn_mask = None
+    keep, row_ok, valid_rows = _open_keyless_rows(keep, b, h, n_rows, lk, q.device)
     if keep is not None:
-        row_ok = torch.broadcast_to(keep, (b, h, n_rows, lk)).any(dim=-1)  # [B, H, R]
-        # A row with no allowed key has no distribution; let it see every key, then zero its output (no NaN).
-        keep = keep | ~row_ok[..., None]
         if bias is None:
             # One additive mask for every chunk: a boolean one is converted (and saved) by the kernel per call.
             zero = torch.zeros((), dtype=q.dtype, device=q.device)
             attn_mask = torch.where(keep, zero, torch.full((), float("-inf"), dtype=q.dtype, device=q.device))
         else:
             attn_mask = torch.where(keep, torch.where(torch.isfinite(bias), bias, 0.0), float("-inf")).to(q.dtype)
-        valid_rows = row_ok.all(dim=1)
-    else:
-        row_ok = None
-        valid_rows = torch.ones(b, n_rows, dtype=torch.bool, device=q.device)
     n = cols.numel()
     parts = []
     for start in range(0, n, d):
@@ -469,16 +474,10 @@ def flex_probe_attention(
     q_sel, keep, bias = _select_rows_and_mask(q, k, query_rows, mask, rows_already_selected)
     n_rows = q_sel.shape[2]
     scale = 1.0 / math.sqrt(d) if scale is None else float(scale)
-    row_ok = None
     bias_f = None
-    if keep is not None:
-        row_ok = torch.broadcast_to(keep, (b, h, n_rows, lk)).any(dim=-1)  # [B, H, R]
-        if bias is not None:  # the additive part on allowed keys only (masked ones go through keep)
-            bias_f = torch.where(keep, bias, 0.0).to(torch.float32)
-        keep = keep | ~row_ok[..., None]  # a row with no allowed key: finite lse, zeroed below (no NaN)
-        valid_rows = row_ok.all(dim=1)
-    else:
-        valid_rows = torch.ones(b, n_rows, dtype=torch.bool, device=q.device)
+    if keep is not None and bias is not None:  # the additive part on allowed keys only (masked ones go through keep)
+        bias_f = torch.where(keep, bias, 0.0).to(torch.float32)
+    keep, row_ok, valid_rows = _open_keyless_rows(keep, b, h, n_rows, lk, q.device)  # finite lse there, zeroed below
     lse = _FlexLogSumExp.apply(q_sel, k, keep, bias_f, scale)  # [B, H, R] float32
     groups = h // hk
     k_img = k.index_select(2, cols).to(torch.float32)  # [B, Hk, N, d]
