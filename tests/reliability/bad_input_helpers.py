@@ -62,3 +62,11 @@ def copy_dataset(src: Path, dst: Path) -> Path:
 def truncate(path: Path, keep: float = 0.5) -> None:
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
+
+
+def truncated_parquet_copy(src: Path, dst: Path) -> Path:
+    """A copy of the dataset ``src`` at ``dst`` with every parquet file truncated (the damaged-table cases)."""
+    ds = copy_dataset(src, dst)
+    for f in (ds / "data").rglob("*.parquet"):
+        truncate(f)
+    return ds

@@ -15,7 +15,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from bad_input_helpers import copy_dataset, one_error, one_error_unchanged, runner, tree, truncate
+from bad_input_helpers import (
+    copy_dataset,
+    one_error,
+    one_error_unchanged,
+    runner,
+    tree,
+    truncate,
+    truncated_parquet_copy,
+)
 from safetensors.torch import load_file, save_file
 from torch_threads import _one_thread  # noqa: F401 (autouse fixture)
 
@@ -37,10 +45,7 @@ def masker_run(tmp_path_factory, toy_dataset: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def damaged_parquet(tmp_path_factory, toy_dataset: Path) -> Path:
-    ds = copy_dataset(toy_dataset, tmp_path_factory.mktemp("bad") / "ds")
-    for f in (ds / "data").rglob("*.parquet"):
-        truncate(f)
-    return ds
+    return truncated_parquet_copy(toy_dataset, tmp_path_factory.mktemp("bad") / "ds")
 
 
 @pytest.fixture(scope="module")

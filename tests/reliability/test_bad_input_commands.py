@@ -11,7 +11,15 @@ from pathlib import Path
 
 import pytest
 import torch
-from bad_input_helpers import TINY_ACT, copy_dataset, one_error, one_error_unchanged, sets, tree, truncate
+from bad_input_helpers import (
+    TINY_ACT,
+    copy_dataset,
+    one_error,
+    one_error_unchanged,
+    sets,
+    tree,
+    truncated_parquet_copy,
+)
 from torch_threads import _one_thread  # noqa: F401 (autouse fixture)
 
 from afp.mask_store import MaskStore
@@ -33,10 +41,7 @@ def act_policy(tmp_path_factory, toy_dataset: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def damaged_parquet(tmp_path_factory, toy_dataset: Path) -> Path:
-    ds = copy_dataset(toy_dataset, tmp_path_factory.mktemp("bad") / "ds")
-    for f in (ds / "data").rglob("*.parquet"):
-        truncate(f)
-    return ds
+    return truncated_parquet_copy(toy_dataset, tmp_path_factory.mktemp("bad") / "ds")
 
 
 @pytest.fixture(scope="module")
