@@ -58,7 +58,7 @@ from afp.checkpoint import (
     verify_checkpoint,
 )
 from afp.errors import UserError
-from afp.pcgrad import Gram, combine, gramian, is_conflict, pcgrad_coefficients
+from afp.pcgrad import Gram, gramian
 
 STRATEGY = "fsdp"
 DCP_DIR = "dcp"
@@ -276,7 +276,7 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
 def _combine(device: torch.device, ps: list[torch.Tensor], g_act: list, g_afp: list, ka: float, kf: float,
              cfg: Any, step: int) -> dict[str, float]:
     """PCGrad on sharded gradients: shard-local Gramian, one all-reduce of 3 numbers, combine in place."""
-    from afp.trainer import TrainingError
+    from afp.trainer import TrainingError, _combine_summed
 
     raw_t = gramian([_local(g) for g in g_act], [_local(g) for g in g_afp]).to(device)
     dist.all_reduce(raw_t, op=dist.ReduceOp.SUM)
@@ -285,13 +285,7 @@ def _combine(device: torch.device, ps: list[torch.Tensor], g_act: list, g_afp: l
     if not all(math.isfinite(v) for v in gram):
         raise TrainingError(f"step {step}: the gradients are not finite (|g_act|^2={gram.act_act}, "
                             f"|g_afp|^2={gram.afp_afp}); stopping (last checkpoint kept)")
-    c_act, c_afp = pcgrad_coefficients(gram, cfg.afp.lam, cfg.afp.mode)
-    combine(ps, g_act, g_afp, c_act * ka, c_afp * kf, consume=True)
-    if cfg.afp.mode != "pcgrad":
-        return {}
-    denom = math.sqrt(gram.act_act * gram.afp_afp)
-    return {"cosine": gram.act_afp / denom if denom > 0 else 0.0, "projected": float(is_conflict(gram)),
-            "g_act_norm": math.sqrt(gram.act_act), "g_afp_norm": math.sqrt(gram.afp_afp)}
+    return _combine_summed(ps, g_act, g_afp, gram, ka, kf, cfg)
 
 
 # -- checkpoints ------------------------------------------------------------------------------------------

@@ -736,6 +736,14 @@ def _combine_accumulated(ctx: DistContext, ps: list[torch.Tensor], acc_act: list
     if not all(math.isfinite(v) for v in gram):
         raise NonFiniteStep(f"step {step + 1}: the gradients are not finite (|g_act|^2={gram.act_act}, "
                             f"|g_afp|^2={gram.afp_afp})", agreed_stop)
+    return _combine_summed(ps, g_act, g_afp, gram, ka, kf, cfg)
+
+
+def _combine_summed(ps: list[torch.Tensor], g_act: list, g_afp: list, gram: Gram, ka: float, kf: float,
+                    cfg: FinetuneConfig) -> dict[str, float]:
+    """Write the step's update ``c_act * ka * g_act + c_afp * kf * g_afp`` into ``p.grad`` (the sums consumed),
+    with the coefficients PCGrad or the weighted sum takes from the scaled Gram; PCGrad's stats (else ``{}``).
+    Shared by the accumulated DDP/one-process step and the FSDP step (afp.fsdp)."""
     c_act, c_afp = pcgrad_coefficients(gram, cfg.afp.lam, cfg.afp.mode)  # type: ignore[arg-type]
     combine(ps, g_act, g_afp, c_act * ka, c_afp * kf, consume=True)
     if cfg.afp.mode != "pcgrad":
