@@ -136,6 +136,13 @@ def _step_of(path: Path) -> int:
         return -1
 
 
+def prune_checkpoints(ckpt_root: Path, step: int, keep: int) -> None:
+    """Remove the steps after ``step`` (a resumed run's abandoned future) and all but the newest ``keep`` up to it."""
+    dirs = _step_dirs(ckpt_root)
+    for p in [d for d in dirs if _step_of(d) > step] + [d for d in dirs if _step_of(d) <= step][:-keep]:
+        shutil.rmtree(p, ignore_errors=True)
+
+
 def remove_stale(run_dir: Path) -> list[Path]:
     """Delete temporary folders and files left by saves that were killed; returns what was removed."""
     return remove_stale_temps(Path(run_dir) / "checkpoints", STALE_PREFIXES)
@@ -195,9 +202,7 @@ def save_checkpoint(
             fsync_tree(tmp)
         fsync_dir(ckpt_root)
         atomic_write_text(ckpt_root / "latest", final.name)
-    dirs = _step_dirs(ckpt_root)
-    for p in [d for d in dirs if _step_of(d) > step] + [d for d in dirs if _step_of(d) <= step][:-keep]:
-        shutil.rmtree(p, ignore_errors=True)
+    prune_checkpoints(ckpt_root, step, keep)
     return final
 
 

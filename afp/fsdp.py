@@ -49,9 +49,8 @@ from afp.checkpoint import (
     VERSION,
     CheckpointError,
     TrainState,
-    _step_dirs,
-    _step_of,
     check_fingerprint,
+    prune_checkpoints,
     restore_rank_rng,
     resumed_state,
     rng_state,
@@ -342,9 +341,7 @@ def save_checkpoint(run_dir: Path, *, step: int, policy: nn.Module, named: list,
             fsync_tree(tmp)
         fsync_dir(ckpt_root)
         atomic_write_text(ckpt_root / "latest", final.name)
-        dirs = _step_dirs(ckpt_root)
-        for p in [d for d in dirs if _step_of(d) > step] + [d for d in dirs if _step_of(d) <= step][:-keep]:
-            shutil.rmtree(p, ignore_errors=True)
+        prune_checkpoints(ckpt_root, step, keep)
     dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
     return final
 
