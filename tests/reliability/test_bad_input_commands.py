@@ -89,7 +89,8 @@ def test_finetune_stops_on_nan_actions_without_a_checkpoint(tmp_path, toy_datase
         pq.write_table(table, f)
     out = tmp_path / "run"
     one_error(["finetune", "-a", "act", "-d", ds, "-o", out, "--steps", "2", "--batch-size", "2", "--no-progress",
-               "--set", "save_every=1", *sets(TINY_ACT)], "step 0", "action loss is nan", "last checkpoint kept")
+               "--set", "save_every=1", *sets(TINY_ACT)], "step 1", "action loss is not finite", "last checkpoint kept",
+              "skip_nonfinite=true")
     assert not list(out.glob("checkpoints/step_*"))
 
 
