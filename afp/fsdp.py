@@ -49,14 +49,15 @@ from afp.checkpoint import (
     VERSION,
     CheckpointError,
     TrainState,
-    _set_rng_state,
-    _step_dirs,
-    _step_of,
+    check_fingerprint,
+    prune_checkpoints,
+    restore_rank_rng,
+    resumed_state,
     rng_state,
     verify_checkpoint,
 )
 from afp.errors import UserError
-from afp.pcgrad import Gram, combine, gramian, is_conflict, pcgrad_coefficients
+from afp.pcgrad import Gram, gramian
 
 STRATEGY = "fsdp"
 DCP_DIR = "dcp"
@@ -214,8 +215,7 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
     once, so its backward passes carry unnormalised sums (action loss x weight, L_AFP x kept) and the
     normalisation enters the PCGrad coefficients once all counts are known.
     """
-    from afp.mask_store import mask_feature_key
-    from afp.trainer import TrainingError, _grounding_loss, _unique
+    from afp.trainer import TrainingError, _agree, _agreed_stats, _micro_forward, _unique
 
     active, measured = cfg.afp.active, cfg.afp.measured
     mode = cfg.afp.mode
@@ -227,25 +227,7 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
     acc_afp: list | None = None
     pending: tuple[Any, Any, float] | None = None
     for m, (raw, idx) in enumerate(zip(micro, indices)):
-        masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
-        batch = adapter.preprocess(policy, raw)
-        with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
-            out = adapter.forward(policy, batch, capture=measured)
-        act = float(out.action_loss.detach())
-        if not math.isfinite(act):
-            local[6] += 1
-        weight = float(out.info.get("loss_weight", len(idx)))
-        local[0] += act * weight
-        local[7] += weight
-        gl = _grounding_loss(cfg, out, masks) if measured else None
-        if gl is not None:
-            local[1] += gl.item() * gl.n_used
-            local[2] += gl.n_used
-            local[3] += gl.n_empty_mask
-            local[4] += gl.n_zero_attention
-        for key, v in out.info.items():
-            if isinstance(v, (int, float)):
-                info[f"info.{key}"] = info.get(f"info.{key}", 0.0) + float(v) / k
+        out, gl, weight = _micro_forward(adapter, policy, raw, len(idx), cameras, cfg, device, local, info, k)
         last = m == k - 1
         if k == 1:
             pending = (out, gl, weight)
@@ -255,16 +237,12 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
         else:
             _is_last_backward(policy, last)
             (out.action_loss * weight).backward()  # FSDP accumulates into the sharded p.grad
-    local[5] = float(stop.signum is not None)
-    agreed = ctx.sum_(torch.tensor(local, dtype=torch.float64, device=device)).tolist()
+    agreed = _agree(ctx, local, stop, device)
     if agreed[6] > 0:
         raise TrainingError(f"step {step}: the action loss is not finite on {int(agreed[6])} micro-batch(es) "
                             "across processes; stopping (last checkpoint kept)")
     kept_total, w_total = agreed[2], agreed[7]
-    stats: dict[str, float] = {"action_loss": agreed[0] / w_total}
-    if measured:
-        stats.update(afp_loss=agreed[1] / kept_total if kept_total > 0 else 0.0, empty_masks=agreed[3],
-                     zero_attention=agreed[4])
+    stats = _agreed_stats(agreed, measured)
     ka, kf = 1.0 / w_total, (1.0 / kept_total if kept_total > 0 else 0.0)
     if pending is not None:
         out, gl, weight = pending
@@ -297,7 +275,7 @@ def train_step(adapter: Any, policy: nn.Module, micro: list[dict[str, Any]], ind
 def _combine(device: torch.device, ps: list[torch.Tensor], g_act: list, g_afp: list, ka: float, kf: float,
              cfg: Any, step: int) -> dict[str, float]:
     """PCGrad on sharded gradients: shard-local Gramian, one all-reduce of 3 numbers, combine in place."""
-    from afp.trainer import TrainingError
+    from afp.trainer import TrainingError, _combine_summed
 
     raw_t = gramian([_local(g) for g in g_act], [_local(g) for g in g_afp]).to(device)
     dist.all_reduce(raw_t, op=dist.ReduceOp.SUM)
@@ -306,13 +284,7 @@ def _combine(device: torch.device, ps: list[torch.Tensor], g_act: list, g_afp: l
     if not all(math.isfinite(v) for v in gram):
         raise TrainingError(f"step {step}: the gradients are not finite (|g_act|^2={gram.act_act}, "
                             f"|g_afp|^2={gram.afp_afp}); stopping (last checkpoint kept)")
-    c_act, c_afp = pcgrad_coefficients(gram, cfg.afp.lam, cfg.afp.mode)
-    combine(ps, g_act, g_afp, c_act * ka, c_afp * kf, consume=True)
-    if cfg.afp.mode != "pcgrad":
-        return {}
-    denom = math.sqrt(gram.act_act * gram.afp_afp)
-    return {"cosine": gram.act_afp / denom if denom > 0 else 0.0, "projected": float(is_conflict(gram)),
-            "g_act_norm": math.sqrt(gram.act_act), "g_afp_norm": math.sqrt(gram.afp_afp)}
+    return _combine_summed(ps, g_act, g_afp, gram, ka, kf, cfg)
 
 
 # -- checkpoints ------------------------------------------------------------------------------------------
@@ -369,9 +341,7 @@ def save_checkpoint(run_dir: Path, *, step: int, policy: nn.Module, named: list,
             fsync_tree(tmp)
         fsync_dir(ckpt_root)
         atomic_write_text(ckpt_root / "latest", final.name)
-        dirs = _step_dirs(ckpt_root)
-        for p in [d for d in dirs if _step_of(d) > step] + [d for d in dirs if _step_of(d) <= step][:-keep]:
-            shutil.rmtree(p, ignore_errors=True)
+        prune_checkpoints(ckpt_root, step, keep)
     dist.barrier()  # no rank runs ahead of a checkpoint it may be asked to resume from
     return final
 
@@ -393,10 +363,7 @@ def load_checkpoint(path: Path, *, policy: nn.Module, named: list, optimizer: to
             f"checkpoint {path} was written by {saved_world} process(es) but this run has {world}: it holds one "
             f"RNG state per process, so resume with {saved_world} process(es) "
             f"(torchrun --nproc-per-node {saved_world}, same --batch-size)")
-    if state.get("fingerprint") != fp:
-        raise CheckpointError(
-            f"checkpoint {path} does not match this run: it was made for a different adapter or set of trainable "
-            f"parameters (fingerprint {state.get('fingerprint')} != {fp})")
+    check_fingerprint(path, state, fp)
     sd = _sharded_state(policy, named, optimizer)
     try:
         with torch.no_grad():
@@ -407,14 +374,8 @@ def load_checkpoint(path: Path, *, policy: nn.Module, named: list, optimizer: to
     if scheduler is not None and state.get("scheduler") is not None:
         scheduler.load_state_dict(state["scheduler"])
     rng_t = load_file(str(path / RNG_FILE))
-    if rank == 0:
-        _set_rng_state({k: v for k, v in rng_t.items() if not k.startswith("rank")}, state["rng"])
-    else:
-        prefix = f"rank{rank}."
-        _set_rng_state({k[len(prefix):]: v for k, v in rng_t.items() if k.startswith(prefix)},
-                       state["rng_ranks"][rank - 1])
-    return TrainState(step=int(state["step"]), config=state["config"], fingerprint=fp, extra=state.get("extra", {}),
-                      world_size=saved_world)
+    restore_rank_rng(rng_t, state, rank)
+    return resumed_state(state, fp, saved_world)
 
 
 # -- the final policy -------------------------------------------------------------------------------------

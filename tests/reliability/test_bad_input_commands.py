@@ -11,18 +11,19 @@ from pathlib import Path
 
 import pytest
 import torch
-from bad_input_helpers import TINY_ACT, copy_dataset, one_error, one_error_unchanged, sets, tree, truncate
+from bad_input_helpers import (
+    TINY_ACT,
+    copy_dataset,
+    one_error,
+    one_error_unchanged,
+    sets,
+    tree,
+    truncated_parquet_copy,
+)
+from torch_threads import _one_thread  # noqa: F401 (autouse fixture)
 
 from afp.mask_store import MaskStore
 from afp.masker.synthetic import write_lerobot
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +41,7 @@ def act_policy(tmp_path_factory, toy_dataset: Path) -> Path:
 
 @pytest.fixture(scope="module")
 def damaged_parquet(tmp_path_factory, toy_dataset: Path) -> Path:
-    ds = copy_dataset(toy_dataset, tmp_path_factory.mktemp("bad") / "ds")
-    for f in (ds / "data").rglob("*.parquet"):
-        truncate(f)
-    return ds
+    return truncated_parquet_copy(toy_dataset, tmp_path_factory.mktemp("bad") / "ds")
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +89,8 @@ def test_finetune_stops_on_nan_actions_without_a_checkpoint(tmp_path, toy_datase
         pq.write_table(table, f)
     out = tmp_path / "run"
     one_error(["finetune", "-a", "act", "-d", ds, "-o", out, "--steps", "2", "--batch-size", "2", "--no-progress",
-               "--set", "save_every=1", *sets(TINY_ACT)], "step 0", "action loss is nan", "last checkpoint kept")
+               "--set", "save_every=1", *sets(TINY_ACT)], "step 1", "action loss is not finite", "last checkpoint kept",
+              "skip_nonfinite=true")
     assert not list(out.glob("checkpoints/step_*"))
 
 
