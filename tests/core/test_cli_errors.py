@@ -43,7 +43,7 @@ def test_bad_inputs_print_one_error_line_and_exit_2(tmp_path: Path):
     _one_error_line(["diagnose", "-a", "act", "-p", f"a={missing}", "-d", f"id={missing}", "-o", missing],
                     "no saved policy at a=")
     _one_error_line(["diagnose", "-a", "act", "-p", f"a={existing}", "-d", "mars=sim:lift", "-o", missing],
-                    "label id or ood")
+                    "a scene setting as its label", "ood_cue", "got 'mars'")
     _one_error_line(["annotate", missing], "does not exist")
 
 
