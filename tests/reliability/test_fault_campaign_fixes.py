@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -73,8 +74,11 @@ def test_a_collect_killed_while_writing_its_dataset_resumes(tmp_path: Path, monk
 
     real = col._write_dataset
 
-    def dies_after_writing(*args, **kwargs):
-        real(*args, **kwargs)
+    killed = tmp_path / "killed"
+
+    def dies_after_writing(task, config, cache, kept, writing, *rest):
+        real(task, config, cache, kept, writing, *rest)
+        shutil.copytree(writing, killed)  # what a SIGKILL leaves: no handler runs to clean it up
         raise KeyboardInterrupt  # stands for the SIGKILL: dataset written, not yet in place
 
     out = tmp_path / "data"
@@ -82,6 +86,9 @@ def test_a_collect_killed_while_writing_its_dataset_resumes(tmp_path: Path, monk
     monkeypatch.setattr(col, "_write_dataset", dies_after_writing)
     with pytest.raises(KeyboardInterrupt):
         col.collect(config, out)
+    # An exception in-process removes the half-built folder; SIGKILL would not: put back what it leaves.
+    shutil.rmtree(tmp_path / ".data.writing", ignore_errors=True)
+    killed.rename(tmp_path / ".data.writing")
     assert not out.exists() and (tmp_path / ".data.writing").is_dir() and (tmp_path / "data.partial").is_dir()
     monkeypatch.setattr(col, "_write_dataset", real)
     report = col.collect(config, out)  # the same command again

@@ -195,7 +195,7 @@ def test_sim_sources_are_checked():
 
     assert parse_sim_spec("ood", "sim:lift_cue") == SimSource("lift_cue", "ood")
     assert parse_sim_spec("id", "sim:lift:2:64:9") == SimSource("lift", "id", 2, 64, 9)
-    for label, spec, msg in (("ood", "sim:", "name a task"), ("train", "sim:lift", "label id or ood"),
+    for label, spec, msg in (("ood", "sim:", "name a task"), ("train", "sim:lift", "a scene setting as its label"),
                              ("id", "sim:lift:two", "integers"), ("id", "sim:lift:1:2:3:4", "expected")):
         with pytest.raises(ValueError, match=msg):
             parse_sim_spec(label, spec)
