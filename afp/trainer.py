@@ -12,6 +12,7 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import threading
 import time
@@ -26,7 +27,7 @@ import torch.distributed as dist
 from pydantic import ValidationError
 from torch.utils.data import DataLoader
 
-from afp.atomic import atomic_write_text, storage_errors
+from afp.atomic import atomic_write_text, fsync_dir, fsync_tree, remove_stale_temps, replacing_dir, storage_errors
 from afp.checkpoint import (
     CheckpointError,
     fingerprint,
@@ -256,8 +257,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     if ctx.main:
         with storage_errors(out, "create the output folder"):
             out.mkdir(parents=True, exist_ok=True)
-        for stale in remove_stale(out):
-            log(f"removed {stale}, left by a checkpoint save that was interrupted")
+        for stale in remove_stale(out) + remove_stale_temps(out, (_POLICY_WRITING,)):
+            log(f"removed {stale}, left by a save that was interrupted")
     seed_everything(cfg.seed)
     run_device = cfg.device
     if ctx.active and cfg.device.startswith("cuda"):
@@ -499,7 +500,14 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         return result
     policy.eval()
     policy_dir = out / "policy"
-    adapter.save_policy(policy, str(policy_dir))
+    # Written beside, synced, then renamed in one step: a kill mid-save leaves the old folder (or none) and a
+    # `.policy.writing` that the next start removes, never a half-written policy or a writer's temporary.
+    with storage_errors(policy_dir), replacing_dir(out / _POLICY_WRITING, policy_dir) as tmp:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        adapter.save_policy(policy, str(tmp))
+        fsync_tree(tmp)
+    fsync_dir(out)
     result.policy_dir = policy_dir
     atomic_write_text(out / "summary.json", json.dumps({
         "steps": step, "first": result.first, "last": result.last, "projections": result.projections,
@@ -509,6 +517,9 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     }, indent=2))
     log(f"done: {step} steps; policy saved in {policy_dir} (native format); curves in {out / 'curves.png'}")
     return result
+
+
+_POLICY_WRITING = ".policy.writing"
 
 
 class _StopSignals:

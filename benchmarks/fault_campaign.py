@@ -12,6 +12,7 @@
   ``fingerprint``), the mask store, JSON (not the report's own ``reused_from_cache`` count).
 - ``demo``: ``afp demo --quick``; resumed by rerunning the same command; compared: both policies' weights,
   the predicted masks, and every number of ``report.json`` except wall times, speeds and paths.
+- ``demo-full``: the same for the full ``afp demo`` (use ``--chain`` to put several kills in one case).
 
 One uninterrupted reference run, then ``--kills`` runs, each SIGKILLed at a uniformly random moment of the
 reference's wall time; ``--aimed`` of them instead wait past that moment until a temporary file or folder
@@ -290,7 +291,15 @@ class Demo(Target):
         return (out / "demo" / "report.json").exists()
 
 
-TARGETS: dict[str, type[Target]] = {"finetune": Finetune, "predict": Predict, "collect": Collect, "demo": Demo}
+class DemoFull(Demo):
+    """The full ``afp demo`` (default preset): the same comparison as ``demo``, minutes instead of seconds per run."""
+
+    def command(self, out: Path) -> list[str]:
+        return _afp("demo", "--out", str(out / "demo"))
+
+
+TARGETS: dict[str, type[Target]] = {"finetune": Finetune, "predict": Predict, "collect": Collect, "demo": Demo,
+                                    "demo-full": DemoFull}
 
 
 # -- launching -----------------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+import torch
 
 from afp.demo.config import demo_config
 from afp.demo.pipeline import DemoPaths, _finetune_stage
@@ -94,3 +95,30 @@ def test_a_collect_killed_while_writing_its_dataset_resumes(tmp_path: Path, monk
     report = col.collect(config, out)  # the same command again
     assert report.reused_from_cache == 1 and report.episodes == 1 and (out / "afp_sim.json").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
+
+@pytest.mark.slow
+def test_a_kill_inside_the_final_policy_save_leaves_no_temporary(tmp_path: Path, toy_dataset: Path) -> None:
+    """The fine-tune campaign killed ``afp finetune`` inside its final ``save_pretrained``: safetensors'
+    ``.tmpXXXXXX`` stayed in ``policy/`` for good. The policy is now written beside and renamed."""
+    from safetensors.torch import load_file
+
+    from afp.config import load_config
+    from afp.trainer import finetune
+
+    out = tmp_path / "run"
+    opts = {"adapter": "act", "dataset": str(toy_dataset), "output_dir": str(out), "steps": 2, "batch_size": 2}
+    sets = ["policy.dim_model=32", "policy.n_heads=4", "policy.dim_feedforward=64", "policy.n_encoder_layers=1",
+            "policy.chunk_size=4", "policy.n_action_steps=4", "afp.lam=10", "save_every=1"]
+    finetune(load_config(options=opts, sets=sets), progress=False, log=lambda m: None)
+    ref = load_file(str(out / "policy" / "model.safetensors"))
+    # What the SIGKILL left: the half-written folder beside the (earlier, complete) policy, with the writer's temporary.
+    (out / ".policy.writing").mkdir()
+    (out / ".policy.writing" / ".tmp0DchTt").write_bytes(b"\0" * 10)
+    messages: list[str] = []
+    finetune(load_config(options=opts, sets=sets), progress=False, resume=True, log=messages.append)
+    assert not (out / ".policy.writing").exists()
+    assert not [p.name for p in (out / "policy").iterdir() if p.name.startswith(".")]
+    assert any(".policy.writing" in m for m in messages)
+    got = load_file(str(out / "policy" / "model.safetensors"))
+    assert all(torch.equal(ref[k], got[k]) for k in ref)
