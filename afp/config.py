@@ -111,6 +111,11 @@ class FinetuneConfig(_Strict):
     schedule: ScheduleConfig = Field(default_factory=ScheduleConfig)
     afp: AFPConfig = Field(default_factory=AFPConfig)
 
+    @field_validator("amp", mode="before")
+    @classmethod
+    def _amp_yaml_off(cls, v: Any) -> Any:
+        return "off" if v is False else v  # `--set amp=off`: YAML 1.1 reads a bare off as False
+
     @field_validator("device")
     @classmethod
     def _device(cls, v: str) -> str:

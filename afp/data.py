@@ -10,6 +10,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
 import torch
 from torch.utils.data import Dataset, default_collate
 
@@ -250,6 +251,25 @@ class ShardedStepBatches(StepBatches):
         self.accum, self.rank, self.world = accum, rank, world
 
     def __getitem__(self, k: int) -> dict[str, Any]:  # type: ignore[override]
-        shards = step_shards(self.first_step + k, self.batch_size, len(self.dataset), self.seed,  # type: ignore[arg-type]
+        step = self.first_step + k
+        shards = step_shards(step, self.batch_size, len(self.dataset), self.seed,  # type: ignore[arg-type]
                              accum=self.accum, rank=self.rank, world=self.world)
-        return {"indices": shards, "micro": [default_collate([self.dataset[i] for i in idx]) for idx in shards]}
+        micro = []
+        lo, _ = shard_bounds(self.batch_size, self.world, self.rank)
+        for m, idx in enumerate(shards):
+            batch = default_collate([self.dataset[i] for i in idx])
+            # Per-sample seeds by position in the step's global batch (see afp.kit.draws): the same whatever
+            # the world size or accumulation; the trainer takes them out before the policy sees the batch.
+            batch[SAMPLE_SEEDS_KEY] = [sample_seed(self.seed, step, m * self.batch_size + lo + j) for j in range(len(idx))]
+            micro.append(batch)
+        return {"indices": shards, "micro": micro}
+
+
+#: Key of a micro-batch's per-sample seeds (a list of ints), added by :class:`ShardedStepBatches`.
+SAMPLE_SEEDS_KEY = "afp.sample_seeds"
+
+
+def sample_seed(seed: int, step: int, position: int) -> int:
+    """The seed of the sample at ``position`` of step ``step``'s global batch (in [0, 2**63))."""
+    state = np.random.SeedSequence([seed & (2**64 - 1), step, position, 0x5EED]).generate_state(1, np.uint64)[0]
+    return int(state) >> 1

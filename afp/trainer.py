@@ -40,9 +40,10 @@ from afp.checkpoint import (
 )
 from afp.config import RESUMABLE_CHANGES, FinetuneConfig
 from afp.curves import plot_curves, read_jsonl
-from afp.data import MaskedLeRobotDataset, ShardedStepBatches, load_metadata
+from afp.data import SAMPLE_SEEDS_KEY, MaskedLeRobotDataset, ShardedStepBatches, load_metadata
 from afp.errors import UserError
 from afp.grounding import afp_loss, pool_mask_to_grid
+from afp.kit.draws import sample_seeds
 from afp.mask_store import mask_feature_key
 from afp.pcgrad import (
     Gram,
@@ -58,8 +59,11 @@ from afp.plugins import get_adapter
 from afp.protocol import adapter_info, check_attention
 from afp.run_log import RunLoggers, check_loggers
 
-#: How checkpoints' runs draw randomness: re-seeded per (seed, step, rank) (:func:`step_seed`).
-RNG_SCHEME = "per-step"
+#: How checkpoints' runs draw randomness: re-seeded per (seed, step, rank) (:func:`step_seed`), and a
+#: flow-matching policy's noise and time per (seed, step, global-batch position) (:mod:`afp.kit.draws`).
+#: "per-step" checkpoints (before per-sample draws) also resume under another world size.
+RNG_SCHEME = "per-sample"
+_WORLD_FREE_RNG = ("per-step", "per-sample")
 
 
 class TrainingError(UserError, RuntimeError):
@@ -319,7 +323,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
             state = load_checkpoint(ckpt, named_params=named, optimizer=optimizer, scheduler=scheduler, fp=fp,
                                     verified=True, rank=ctx.rank, world_size=ctx.world)
         _check_resume_config(state.config, cfg)
-        if state.world_size != ctx.world and state.extra.get("rng") != RNG_SCHEME:
+        if state.world_size != ctx.world and state.extra.get("rng") not in _WORLD_FREE_RNG:
             raise CheckpointError(
                 f"checkpoint {ckpt} was written by {state.world_size} process(es) before randomness was drawn per "
                 f"step, so it resumes only under {state.world_size} (torchrun --nproc-per-node {state.world_size})")
@@ -600,9 +604,11 @@ def _micro_forward(adapter: Any, policy: torch.nn.Module, raw: dict[str, Any], n
     """Forward one micro-batch and add it to the step's ``local`` sums (layout: see :func:`_train_step`) and to
     ``info``'s means over the ``n_micro`` micro-batches; returns the output, grounding loss (``None`` unless
     measured) and action-loss weight. Shared by the DDP/one-process step and the FSDP step (afp.fsdp)."""
+    raw = dict(raw)
+    seeds = raw.pop(SAMPLE_SEEDS_KEY, None)  # per global-batch position: see afp.kit.draws
     masks = {c: raw[mask_feature_key(c)] for c in cameras if mask_feature_key(c) in raw}
     batch = adapter.preprocess(policy, raw)
-    with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
+    with sample_seeds(seeds), torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=cfg.amp == "bf16"):
         out = adapter.forward(policy, batch, capture=cfg.afp.measured)
     act = float(out.action_loss.detach())
     if not math.isfinite(act):

@@ -10,6 +10,8 @@ An adapter imports from here and from :mod:`afp.protocol`, nothing else of afp (
   :func:`outside_checkpoint`, :func:`in_backward`) and the gradient-path check :func:`check_capture_has_grad`;
 - hooks and instance patches that never outlive their block (:func:`forward_pre_hooks`, :func:`forward_hooks`,
   :func:`patched_attributes`); per-policy state (:class:`PolicyStates`) and :func:`unwrap_policy`;
+- per-sample random draws that do not depend on the process split (:func:`sample_seeds`,
+  :func:`seeded_sampling`, :func:`per_sample_rows`, :func:`current_sample_seeds`);
 - :func:`named_trainable`, :func:`require_package` (optional dependencies with an install hint);
 - tiny builds: :class:`TinyCase`, :func:`toy_case`; size specs from ``policy.tiny`` and the sizes file in
   :mod:`afp.kit.tiny`; LeRobot policy I/O lives in :mod:`afp.kit.lerobot`, and what LeRobot's
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 from afp.extras import MissingExtraError, require_package
 from afp.kit.base import AdapterBase, batch_size_of, plain_info, recording
+from afp.kit.draws import current_sample_seeds, per_sample_rows, sample_seeds, seeded_sampling
 from afp.kit.hooks import forward_hooks, forward_pre_hooks, patched_attributes
 from afp.kit.probe import (
     causal_row_mask,
@@ -49,7 +52,8 @@ from afp.protocol import (
 __all__ = [
     "PROTOCOL_VERSION", "AdapterBase", "AdapterInfo", "AdapterOutput", "AttentionRecord", "ImageFit",
     "MissingExtraError", "PolicyStates", "TinyCase", "TokenGrid", "ViewGrid", "batch_size_of", "causal_row_mask",
-    "check_attention", "check_capture_has_grad", "check_key_length", "flex_probe_attention", "forward_hooks", "forward_pre_hooks",
+    "check_attention", "check_capture_has_grad", "current_sample_seeds", "per_sample_rows", "sample_seeds",
+    "seeded_sampling", "check_key_length", "flex_probe_attention", "forward_hooks", "forward_pre_hooks",
     "in_backward", "named_trainable", "outside_checkpoint", "patched_attributes", "plain_info", "probe_attention",
     "probe_attention_rows", "recording", "reduce_action_rows", "sdpa_probe_attention", "require_package", "requires_grad_any", "toy_batch",
     "toy_case", "toy_dataset", "unwrap_policy", "view_column_slices",

@@ -26,6 +26,7 @@ from afp.constants import MASK_PREFIX, camera_short_name, is_mask_key, mask_feat
 from afp.errors import UserError
 from afp.extras import require_package
 from afp.kit.base import AdapterBase
+from afp.kit.draws import seeded_sampling
 from afp.kit.state import PolicyStates, unwrap_policy
 
 
@@ -406,6 +407,9 @@ class LeRobotAdapter(AdapterBase):
 
     name: str = ""
     policy_type: str = ""
+    #: The policy's attribute holding its flow-matching model (``sample_noise``/``sample_time``), whose draws
+    #: are made per sample under the trainer's seeds (:mod:`afp.kit.draws`); None: the policy draws none.
+    flow_model: str | None = None
 
     def __init__(self, layers: list[int] | None = None) -> None:
         """``layers``: restrict a-bar to these layer indices (default: every layer whose attention is trained)."""
@@ -514,8 +518,20 @@ class LeRobotAdapter(AdapterBase):
         return self.io.preprocess(unwrap_policy(policy), batch)
 
     def policy_loss(self, policy: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
-        """The policy's own ``forward`` loss; afp's mask features are supervision, never policy inputs."""
-        return policy.forward({k: v for k, v in batch.items() if not is_mask_key(k)})
+        """The policy's own ``forward`` loss; afp's mask features are supervision, never policy inputs.
+
+        A flow-matching policy's noise and time are drawn per sample under the trainer's seeds (when it opened
+        them), so they do not depend on how the batch is split over processes or micro-batches.
+        """
+        inputs = {k: v for k, v in batch.items() if not is_mask_key(k)}
+        with self.seeded_draws(policy):
+            return policy.forward(inputs)
+
+    def seeded_draws(self, policy: nn.Module) -> ContextManager[None]:
+        """Per-sample seeded noise/time for ``flow_model`` (nothing for a policy without one)."""
+        if self.flow_model is None:
+            return contextlib.nullcontext()
+        return seeded_sampling(getattr(unwrap_policy(policy), self.flow_model))
 
     def counted_layers(self, policy: nn.Module) -> list[int]:
         """Layer indices a-bar averages (subclasses: the layers whose attention is trained)."""

@@ -63,6 +63,9 @@ class PI05Adapter(SdpaHost, LeRobotAdapter):
 
     host_label = "pi0.5"
     sdpa_host = staticmethod(use_sdpa)
+    # PI05Pytorch: sample_noise / sample_time, drawn per sample under the trainer's seeds. No loss_weight:
+    # pi0.5's loss is a plain mean over (sample, step, action dim), so each sample weighs the same.
+    flow_model = "model"
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         from afp_adapters.pi05.tiny import tiny_pi05, tiny_pi05_overrides, tiny_spec_from

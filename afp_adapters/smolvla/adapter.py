@@ -30,6 +30,7 @@ import json
 from pathlib import Path
 from typing import Any, ContextManager, Mapping
 
+import torch
 from torch import nn
 
 from afp.kit import (
@@ -65,6 +66,30 @@ class SmolVLAAdapter(SdpaHost, LeRobotAdapter):
 
     host_label = "SmolVLA"
     sdpa_host = staticmethod(use_sdpa)
+    flow_model = "model"  # VLAFlowMatching: sample_noise / sample_time
+
+    def policy_loss(self, policy: nn.Module, batch: Mapping[str, Any]) -> tuple[torch.Tensor, Mapping[str, Any]]:
+        """SmolVLA's own loss, plus ``info["loss_weight"]``: the count it divides by.
+
+        LeRobot's SmolVLA divides the summed flow-matching error by the non-padded action entries of the whole
+        batch (``(~action_is_pad).sum() * action_dim``), which differs between samples near an episode's end;
+        a multi-process run weights each rank's loss by it so the ranks' losses add up to the one-process loss.
+        """
+        loss, info = super().policy_loss(policy, batch)
+        info = dict(info or {})
+        info["loss_weight"] = self.loss_weight(policy, batch)
+        return loss, info
+
+    @staticmethod
+    def loss_weight(policy: nn.Module, batch: Mapping[str, Any]) -> float:
+        """What SmolVLA's loss divides by: non-padded (step, action-dim) entries, or all of them without padding."""
+        cfg = unwrap_policy(policy).config
+        action = batch["action"]
+        dim = min(int(cfg.action_feature.shape[0]), int(cfg.max_action_dim))
+        pad = batch.get("action_is_pad")
+        if pad is None:
+            return float(action.shape[0] * action.shape[1] * dim)
+        return float(max(1, int((~pad).sum()) * dim))
 
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
         from afp_adapters.smolvla.tiny import tiny_smolvla_overrides, tiny_spec_from

@@ -256,3 +256,31 @@ def test_accelerate_launch_two_processes_equal_one_process(toy_dataset, referenc
     assert {r["world"] for r in r0 + r1} == {2} and [r["step"] for r in r0] == [r["step"] for r in r1] == [1, 2]
     for a, b, c in zip(_trace(reference, 0), r0, r1):
         assert b["indices"][0] + c["indices"][0] == a["indices"][0] and b["projected"] == c["projected"] == a["projected"]
+
+
+@pytest.mark.slow
+def test_two_ranks_under_bf16_autocast_follow_one_process(toy_dataset, tmp_path):
+    """amp=bf16 on 2 ranks: the same PCGrad decisions as one process, weights within bf16's rounding.
+
+    A bf16 forward on half the batch rounds differently from one on the whole batch (kernel blocking), and
+    the rounding grows through the backward: in ONE process, grad_accum=2 x batch 2 vs batch 4 under bf16
+    differs by 4.8% in the step-2 update (2026-12-24, this CPU; float32: 4e-6). Two ranks differ from one
+    process by as much (4.4%), so the bound is bf16's split noise; a lost or double-counted rank would be
+    ~50-100%."""
+    steps, batch, sets = 2, 4, ["policy.dropout=0", "save_every=1", "keep_checkpoints=2", "amp=bf16"]
+    single, multi = tmp_path / "single", tmp_path / "multi"
+    _single(toy_dataset, single, steps, batch, sets)
+    proc = _torchrun(toy_dataset, multi, steps, batch, sets)
+    assert proc.returncode == 0, _log_text(multi)
+    w1, w2 = _weights(single, steps), _weights(multi, steps)
+    diff = _max_diff(w1, w2)
+    # Step 2's update, 2 ranks vs 1 process, relative to its size over all weights.
+    u1 = {k: w1[k] - _weights(single, 1)[k] for k in w1}
+    u2 = {k: w2[k] - _weights(multi, 1)[k] for k in w2}
+    rel = (sum(float((u1[k] - u2[k]).pow(2).sum()) for k in u1) / sum(float(u1[k].pow(2).sum()) for k in u1)) ** 0.5
+    print(f"bf16: max |w_2ranks - w_1process| {diff:.3g}; step-2 update, relative difference {rel:.3g}")
+    assert diff < 5e-4 and rel < 0.15, (diff, rel)
+    ref, r0, r1 = _trace(single, 0), _trace(multi, 0), _trace(multi, 1)
+    for a, b, c in zip(ref, r0, r1):
+        assert b["projected"] == c["projected"] and b["cosine"] == c["cosine"]
+        assert abs(b["cosine"] - a["cosine"]) < 1e-2

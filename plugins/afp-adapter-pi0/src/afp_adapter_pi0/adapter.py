@@ -42,6 +42,7 @@ class PI0Adapter(LeRobotAdapter):
 
     name = "pi0"
     policy_type = "pi0"
+    flow_model = "model"  # PI0Pytorch's sample_noise / sample_time, drawn per sample under the trainer's seeds
 
     # -- construction (hooks of LeRobotAdapter) ---------------------------------------------------------
     def build_context(self, overrides: dict[str, Any]) -> tuple[dict[str, Any], ContextManager[Any], Any]:
