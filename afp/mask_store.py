@@ -294,6 +294,8 @@ class MaskStore:
                 raise MaskStoreError(
                     f"episode {episode} camera {name!r}: mask values must be in [0, 1], got [{m.min():.3g}, {m.max():.3g}]"
                 )
+            if m.shape[0] == 0:
+                raise MaskStoreError(f"episode {episode} camera {name!r}: zero frames; an episode's masks need one per frame")
             if n_frames is None:
                 n_frames = m.shape[0]
             elif m.shape[0] != n_frames:

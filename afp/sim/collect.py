@@ -194,6 +194,25 @@ def _prepare_cache(out: Path, config: CollectConfig) -> Path:
     return cache
 
 
+def _run_key(config: CollectConfig) -> dict:
+    """What decides a collection's dataset (recorded in its ``afp_sim.json``)."""
+    return {**config.cache_key(), "seed": config.seed, "episodes": config.episodes, "max_attempts": config.max_attempts}
+
+
+def _finished_before_cleanup(out: Path, config: CollectConfig) -> CollectReport | None:
+    """The report of a finished dataset of exactly this collection whose partial cache is still there (its run
+    was killed between the rename and the cache's removal), else None."""
+    record, cache = out / "afp_sim.json", partial_cache_dir(out)
+    if not (out.is_dir() and record.is_file() and (cache / "config.json").is_file()):
+        return None
+    try:
+        data = json.loads(record.read_text())
+        report = CollectReport(**data)
+    except (json.JSONDecodeError, UnicodeDecodeError, TypeError):
+        return None
+    return report if report.extra.get("collect") == _run_key(config) else None
+
+
 def partial_cache_dir(out: Path) -> Path:
     """``<out>.partial``: the per-seed cache of a collection into ``out``."""
     return out.with_name(out.name + ".partial")
@@ -245,6 +264,11 @@ def collect(
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise CollectError(f"--out {out} is a file, not a folder; choose another --out")
+    done = _finished_before_cleanup(out, config)
+    if done is not None:  # a run killed after renaming its dataset into place, before removing its cache
+        if not keep_cache:
+            shutil.rmtree(partial_cache_dir(out), ignore_errors=True)
+        return done
     if out.exists() and not overwrite:
         raise CollectError(f"{out} already exists; pass --overwrite to replace it (a cached partial run in {out.name}.partial is kept)")
     for parent in out.parents:
@@ -288,6 +312,7 @@ def collect(
         out=str(out), task=task.name, setting=setting, episodes=len(kept), frames=frames, failures=len(failed),
         attempted_seeds=attempted, kept_seeds=kept, failed_seeds=failed, reused_from_cache=reused,
         cameras=list(config.cameras), size=config.size, instruction=task.instruction,
+        extra={"collect": _run_key(config)},
     )  # fmt: skip
     with storage_errors(writing, "write the dataset"):
         try:

@@ -31,6 +31,7 @@ def test_round_trip_and_resume_listing(tmp_path):
         ({"top": torch.full((2, 4, 4), float("nan"))}, "NaN"),
         ({"top": torch.rand(2, 4, 4), "wrist": torch.rand(3, 4, 4)}, "frame counts"),
         ({}, "no cameras"),
+        ({"top": torch.rand(0, 4, 4)}, "zero frames"),
     ],
 )
 def test_bad_masks_are_refused(tmp_path, masks, match):

@@ -81,7 +81,13 @@ def test_resume_is_exact(tmp_path: Path, paper_root: Path):
     full = train(_cfg(paper_root, tmp_path / "full", 5))
     part = train(_cfg(paper_root, tmp_path / "part", 2))
     assert part.steps == 2
+    # What a SIGKILL inside a later save leaves (save_checkpoint's temporary name): the resume from the
+    # older checkpoint removes it and is still exact.
+    killed = tmp_path / "part" / "checkpoints" / ".tmp_step_0000004_4242"
+    killed.mkdir()
+    (killed / "model.safetensors").write_bytes(b"\0" * 10)
     resumed = train(_cfg(paper_root, tmp_path / "part", 5), resume=True)
+    assert not killed.exists()
     assert resumed.steps == 5 and full.steps == 5
     a, b = load_state(full.checkpoint), load_state(resumed.checkpoint)
     assert a.keys() == b.keys()

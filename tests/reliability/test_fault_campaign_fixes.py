@@ -96,6 +96,16 @@ def test_a_collect_killed_while_writing_its_dataset_resumes(tmp_path: Path, monk
     assert report.reused_from_cache == 1 and report.episodes == 1 and (out / "afp_sim.json").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
 
+    # A kill between the rename and the cache's removal leaves the finished dataset and its cache (as
+    # keep_cache does): the same command then finishes the cleanup and reports the dataset, which it keeps.
+    col.collect(config, out, overwrite=True, keep_cache=True)
+    record = (out / "afp_sim.json").read_bytes()
+    with pytest.raises(col.CollectError, match="already exists"):  # another collection into it is still refused
+        col.collect(col.CollectConfig("lift", 2, "id", ("agentview",), 32, seed=0), out)
+    again = col.collect(config, out)
+    assert again.episodes == 1 and again.kept_seeds == report.kept_seeds and (out / "afp_sim.json").read_bytes() == record
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+
 
 @pytest.mark.slow
 def test_a_kill_inside_the_final_policy_save_leaves_no_temporary(tmp_path: Path, toy_dataset: Path) -> None:
