@@ -44,10 +44,11 @@ def single(toy_dataset, tmp_path_factory) -> Path:
 def test_split_batches_give_the_whole_batch_loss_only_with_per_sample_seeds(toy_dataset) -> None:
     """Loss of 4 samples == the loss_weight-weighted mean of its two halves' losses, under the per-sample seeds
     (noise and time drawn by position); drawn from the global RNG instead, the halves' draws differ."""
+    from torch.utils.data import default_collate
+
     from afp.data import MaskedLeRobotDataset, load_metadata, sample_seed
     from afp.kit import sample_seeds
     from afp.plugins import get_adapter
-    from torch.utils.data import default_collate
 
     adapter = get_adapter("smolvla")
     meta = load_metadata(str(toy_dataset))
