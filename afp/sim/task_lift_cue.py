@@ -7,6 +7,10 @@ is not task-relevant, so the ground-truth mask leaves it out. In the OOD scenes 
 else (never at its ID offset, never near the cube) and the usual 3-5 random distractors are added; a
 policy that learnt the shortcut reaches for where the cube "should" be.
 
+``reach_cue`` is the short-horizon variant on the same scenes: bring the open gripper down onto the cube
+(success: the grip point within ``REACH_TOLERANCE`` of the cube's centre), no grasp and no lift. It asks the
+same question (find the cube, or find the cue) of a policy with far less to learn.
+
 The task layout (cube pose, robot noise) of seed s is the same in ID and OOD, as for every task.
 The cube's range (+-5 cm) is narrower than ``lift``'s (+-10 cm) so that a small policy trained for
 minutes on a CPU can learn the task at all (``afp demo`` uses it); the cue's offset is larger than that
@@ -26,6 +30,7 @@ CUE_OFFSET = (0.0, 0.13)  # metres from the cube's centre, ID scenes only
 CUE_SIZE = (0.025, 0.05)  # radius, half height
 CUE_MIN_DISTANCE_OOD = 0.11  # from the cube and from the ID offset position
 CUE_STREAM = 3  # scene_rng stream of the OOD cue placement (0-2 are the layout and distractors)
+REACH_TOLERANCE = 0.025  # metres, grip point to cube centre, for reach_cue's success
 
 
 @lru_cache(maxsize=None)
@@ -59,6 +64,17 @@ def lift_cue_class() -> type:
     return LiftCue
 
 
+@lru_cache(maxsize=None)
+def reach_cue_class() -> type:
+    class ReachCue(lift_cue_class()):
+        def _check_success(self) -> bool:
+            grip = self.sim.data.site_xpos[self.robots[0].eef_site_id["right"]]
+            cube = self.sim.data.body_xpos[self.cube_body_id]
+            return bool(np.linalg.norm(grip - cube) < REACH_TOLERANCE)
+
+    return ReachCue
+
+
 def cue_position(setting: str, seed: int, cube_xy: np.ndarray, table_xy: np.ndarray) -> np.ndarray:
     """ID (and ood_distractors): the fixed offset from the cube. OOD (and ood_cue): a seeded spot away
     from both the cube and that offset."""
@@ -83,12 +99,33 @@ def _expert(sim):
     return _lift_expert(sim)
 
 
-def _env():
+def _reach_expert(sim):
+    from afp.sim.experts import OPEN, Phase, PhaseMachine, above
+    from afp.sim.tasks import _cube_yaw
+
+    cube = lambda s: s.body_pos("cube_main")  # noqa: E731
+    return PhaseMachine(
+        [
+            Phase("approach", above(cube, 0.10), OPEN, yaw=_cube_yaw("cube_main"), tol=0.015),
+            Phase("descend", cube, OPEN, tol=0.01, max_steps=40, speed=0.3),
+        ]
+    )
+
+
+def _kwargs():
     from afp.sim.envs import uniform_sampler
 
     kw = base_kwargs()
     kw["placement_initializer"] = uniform_sampler("ObjectSampler", None, list(CUBE_RANGE), list(CUBE_RANGE), (0, 0, 0.8))
-    return lift_cue_class(), kw
+    return kw
+
+
+def _env():
+    return lift_cue_class(), _kwargs()
+
+
+def _reach_env():
+    return reach_cue_class(), _kwargs()
 
 
 TASK = TaskSpec(
@@ -105,3 +142,17 @@ TASK = TaskSpec(
         "to the cube's +y side; OOD: the cylinder >= 0.11 m from the cube and from that offset, plus 3-5 distractors"
     ),
 )
+
+REACH_TASK = TaskSpec(
+    name="reach_cue",
+    title="Reach (shortcut cue)",
+    instruction="touch the red cube",
+    horizon=80,  # the expert succeeds after 43-51 steps (seeds 0-11)
+    relevant_prefixes=("cube_",),
+    keepout_bodies=("cube_main", "cue_main"),
+    env_factory=_reach_env,
+    expert_factory=_reach_expert,
+    init_distribution=TASK.init_distribution + "; success: the open gripper's grip point within 0.025 m of the cube's centre",
+)
+
+TASKS_DEFINED = (TASK, REACH_TASK)
