@@ -57,3 +57,26 @@ def test_expert_lifts_the_cube_despite_the_cue(env):
     task = get_task("lift_cue")
     assert run_expert(env, task, 0, "id").success
     assert run_expert(env, task, 0, "ood").success
+
+
+def test_reach_cue_expert_touches_the_cube_and_success_needs_the_cube():
+    """reach_cue: the same scenes; the expert's open gripper ends on the cube. Its success is about the cube:
+    the grip point held where the cue says the cube is (the ID offset, in an OOD scene) is not a success."""
+    from afp.sim.experts import Sim
+    from afp.sim.task_lift_cue import REACH_TOLERANCE
+
+    task = get_task("reach_cue")
+    env = make_env(task)
+    try:
+        for setting in ("id", "ood"):
+            rec = run_expert(env, task, 1, setting)
+            assert rec.success and rec.steps_to_success is not None and rec.steps_to_success < task.horizon
+            assert "descend" in rec.phases and "grasp" not in rec.phases
+        env.afp_reset(1, "ood")
+        sim = Sim(env)
+        cue, cube = sim.body_pos("cue_main"), sim.body_pos("cube_main")
+        fake = cue - np.array([*CUE_OFFSET, 0.0])  # where the shortcut points in this OOD scene
+        assert np.linalg.norm(fake - cube) > 3 * REACH_TOLERANCE
+        assert not env._check_success()  # the start pose is no success either
+    finally:
+        env.close()
