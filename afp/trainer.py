@@ -332,6 +332,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         if kstep is not None and "pcgrad_schedule" in state.extra:
             kstep.load_state_dict(state.extra["pcgrad_schedule"])
         skipped_total = int(state.extra.get("skipped", 0))
+        first_stats = dict(state.extra.get("first") or {})  # step 1's stats, not this invocation's first step
         moved = (f" (written by {state.world_size} process(es), now {ctx.world}: same global batch)"
                  if state.world_size != ctx.world else "")
         log(f"resumed from {ckpt} at step {start}{moved}")
@@ -345,6 +346,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         if has_checkpoints(out):
             raise CheckpointError(f"{out} already holds checkpoints: pass --resume to continue, or choose a new output_dir")
         projections_total = skipped_total = 0
+        first_stats = {}
         if ctx.main:
             atomic_write_text(log_path, "")
         if cfg.rank_trace:
@@ -366,7 +368,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
         # (dropout, VAE sampling) or a resumed run would diverge from an uninterrupted one.
         generator=torch.Generator().manual_seed(cfg.seed),
     )
-    result = FinetuneResult(out, start, None, projections=projections_total, skipped=skipped_total)
+    result = FinetuneResult(out, start, None, first=first_stats, projections=projections_total, skipped=skipped_total)
     loggers = (RunLoggers(cfg.log, out, start=start, run_config=cfg.model_dump(mode="json"), name=out.name)
                if ctx.main else None)
     if loggers is not None and loggers.active:
@@ -377,7 +379,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
 
     def checkpoint(step: int) -> None:
         # Collective under torchrun: every rank hands its RNG state to rank 0, which alone writes.
-        extra = {"projections": result.projections, "skipped": result.skipped, "rng": RNG_SCHEME,
+        extra = {"projections": result.projections, "skipped": result.skipped, "rng": RNG_SCHEME, "first": result.first,
                  **({"pcgrad_schedule": kstep.state_dict()} if kstep is not None else {})}
         if cfg.fsdp:  # every rank writes its shards too
             fsdp.save_checkpoint(out, step=step, policy=policy, named=named, optimizer=optimizer, scheduler=scheduler,
@@ -459,7 +461,7 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
                         f.write(json.dumps({"step": step, "rank": ctx.rank, "world": ctx.world, "pid": os.getpid(),
                                             "indices": item["indices"], "projected": stats.get("projected"),
                                             "cosine": stats.get("cosine"), "action_loss": stats["action_loss"]}) + "\n")
-                if step == start + 1:
+                if step == start + 1 and not result.first:  # (a checkpoint from before "first" was kept: this step)
                     result.first = {k: v for k, v in stats.items() if isinstance(v, float)}
                 if step % cfg.log_every == 0 or step == cfg.steps:
                     row = _log_row(step, window, result.projections, scheduler, time.perf_counter() - t_last)

@@ -72,7 +72,7 @@ def test_sigkill_at_a_random_moment_then_sigterm_then_resume_is_bit_identical(to
     seed = random.randrange(10**6)
     rnd = random.Random(seed)
     straight = tmp_path / "straight"
-    finetune(_cfg(toy_dataset, straight), progress=False)
+    ref = finetune(_cfg(toy_dataset, straight), progress=False)
 
     out = tmp_path / "run"
     # 1. SIGKILL somewhere after the first checkpoint: inside a step, a log write or a checkpoint save. The
@@ -109,6 +109,10 @@ def test_sigkill_at_a_random_moment_then_sigterm_then_resume_is_bit_identical(to
         assert torch.equal(a[k], b[k]), f"seed {seed} (killed near step {killed_at}): {k} differs"
     assert not [p.name for p in (out / "checkpoints").iterdir() if p.name.startswith(".")]
     assert _logged_steps(out) == list(range(1, STEPS + 1))
+    # The run's step-1 stats (what the demo reports as "first") survive the resumes (the demo fault
+    # campaign found them replaced by the resumed invocation's first step).
+    timeless = lambda d: {k: v for k, v in d.items() if k != "step_time"}  # noqa: E731
+    assert timeless(res.first) == timeless(ref.first) and "action_loss" in res.first
 
 
 def test_stale_temps_are_removed_and_a_corrupt_latest_falls_back(toy_dataset, tmp_path):
