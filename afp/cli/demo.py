@@ -13,8 +13,9 @@ from afp.errors import UserError
 
 
 def demo_cmd(
-    quick: Annotated[bool, typer.Option("--quick", help="Tiny everything (~3 min): checks the pipeline, not the science.")] = False,
-    out: Annotated[Optional[Path], out_option("Output folder (default runs/demo, or runs/demo_quick).")] = None,
+    quick: Annotated[bool, typer.Option("--quick", help="Tiny everything (~3 min): checks the pipeline, not the science. Same as --preset quick.")] = False,
+    preset: Annotated[Optional[str], typer.Option("--preset", help="quick, full (the default) or long (3 training seeds, 1500 steps, 30 rollouts per cell; sized for <= 2 h on 2 cores, not yet timed).")] = None,
+    out: Annotated[Optional[Path], out_option("Output folder (default runs/demo, runs/demo_quick or runs/demo_long).")] = None,
     masks: Annotated[str, typer.Option("--masks", help="predicted (masker, the full AFP loop) or gt (ground truth, to compare).")] = "predicted",
     set_: Annotated[Optional[list[str]], set_option("Override a demo field: policy.lam=3, eval.episodes=20.")] = None,
     fresh: Annotated[bool, typer.Option("--fresh", help="Delete --out first instead of resuming the stages finished there.")] = False,
@@ -36,20 +37,34 @@ def demo_cmd(
         raise UserError(f"--masks must be 'predicted' or 'gt', got {masks!r}")
     overrides = parse_set(set_ or [])
     overrides["masks"] = masks
-    cfg = demo_config(quick, overrides)
-    out = out or Path("runs") / ("demo_quick" if quick else "demo")
+    cfg = demo_config(quick, overrides, preset=preset)
+    out = out or Path("runs") / ("demo" if cfg.preset == "full" else f"demo_{cfg.preset}")
 
     from afp.demo.pipeline import run_demo
 
     result = run_staged("demo", run_demo, cfg, out, fresh=fresh, console=console, err=err)
-    rows = result["headline"]
-    table = Table(title=f"afp demo ({cfg.preset}): direct vs AFP on {cfg.data.task}, 95% intervals")
-    table.add_column("metric")
-    for r in rows:
-        table.add_column(r["policy"])
-    for metric in list(rows[0])[1:]:
-        table.add_row(metric, *(r[metric] for r in rows))
-    console.print(table)
+    if "seeds" in result:
+        from afp.demo.seeds import seed_rows
+
+        sec = result["seeds"]
+        table = Table(title=f"afp demo ({cfg.preset}): direct vs AFP on {cfg.data.task} across training seeds "
+                            f"{sec['training_seeds']}, mean [95% t-interval over seeds]")
+        rows = seed_rows(sec)
+        for col in rows[0]:
+            table.add_column(col)
+        for r in rows:
+            table.add_row(*r.values())
+        console.print(table)
+        console.print("per-seed headlines (95% intervals over held-out episodes): see the report", highlight=False)
+    else:
+        rows = result["headline"]
+        table = Table(title=f"afp demo ({cfg.preset}): direct vs AFP on {cfg.data.task}, 95% intervals")
+        table.add_column("metric")
+        for r in rows:
+            table.add_column(r["policy"])
+        for metric in list(rows[0])[1:]:
+            table.add_row(metric, *(r[metric] for r in rows))
+        console.print(table)
     for v in result["verdicts"]:
         console.print(f"- {v}", highlight=False)
     console.print(f"stages took {result['stages_total_seconds'] / 60:.1f} min in all; report: {out / 'report.html'} (JSON: {out / 'report.json'})")

@@ -1,9 +1,11 @@
-"""What ``afp demo`` runs: one pydantic model with two presets (the full demo and ``--quick`` for CI).
+"""What ``afp demo`` runs: one pydantic model with three presets (full, ``quick`` for CI, ``long`` with seeds).
 
 Every number the demo's science depends on lives here, is written into the report, and can be changed
 with ``--set key=value``, so a reader can rerun exactly what produced a report, or vary one thing.
 The full preset is sized for about 15 minutes on 2 CPU cores; ``quick`` only checks that the pipeline
-runs end to end (a few episodes, a few optimiser steps), it says nothing about AFP.
+runs end to end (a few episodes, a few optimiser steps), it says nothing about AFP. ``long`` is the full
+preset with three training seeds, 1500 steps and 30 rollouts per cell, sized (not measured) for <= 2 h on
+2 cores; with several seeds the report adds an across-seed table (:mod:`afp.demo.seeds`).
 """
 
 from __future__ import annotations
@@ -12,9 +14,10 @@ import hashlib
 import json
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer, model_validator
 
 from afp.config import deep_merge
+from afp.errors import UserError
 
 
 class _Strict(BaseModel):
@@ -56,10 +59,32 @@ class PolicyPlan(_Strict):
     batch_size: int = Field(8, ge=1)
     lr: float = 3e-4
     seed: int = 0
+    seeds: list[int] | None = Field(
+        None, description="training seeds, each fine-tunes both policies (None: [seed], one run each, as before)")
     lam: float = Field(10.0, ge=0, description="L_AFP weight of the AFP run (ACT's AFP gradient is ~2% of the action gradient)")
     mode: Literal["pcgrad", "weighted"] = "pcgrad"
     overrides: dict[str, Any] = Field(default_factory=dict, description="ACT config fields (chunk_size, dim_model, ...)")
     log_every: int = Field(25, ge=1)
+
+    @field_validator("seeds")
+    @classmethod
+    def _check_seeds(cls, v: list[int] | None) -> list[int] | None:
+        if v is not None and (not v or len(set(v)) != len(v)):
+            raise ValueError(f"policy.seeds must be a non-empty list of distinct seeds, got {v}")
+        return v
+
+    @model_serializer(mode="wrap")
+    def _drop_unset_seeds(self, handler: Any) -> dict[str, Any]:
+        # Unset ``seeds`` is left out of dumps, so configs (and fingerprints) from before the field existed
+        # stay the same: a resumed full or quick demo, or an ``afp study``, is not refused as another config.
+        data = handler(self)
+        if self.seeds is None:
+            data.pop("seeds", None)
+        return data
+
+    def training_seeds(self) -> list[int]:
+        """The seeds each policy is fine-tuned with: ``seeds``, or ``[seed]`` when it is unset."""
+        return list(self.seeds) if self.seeds is not None else [self.seed]
 
 
 class EvalPlan(_Strict):
@@ -71,7 +96,7 @@ class EvalPlan(_Strict):
 
 
 class DemoConfig(_Strict):
-    preset: Literal["full", "quick"] = "full"
+    preset: Literal["full", "quick", "long"] = "full"
     masks: Literal["predicted", "gt"] = Field("predicted", description="masks the AFP run trains on")
     data: DataPlan = Field(default_factory=DataPlan)
     masker: MaskerPlan = Field(default_factory=MaskerPlan)
@@ -117,7 +142,21 @@ QUICK: dict[str, Any] = {
 }
 
 
-def demo_config(quick: bool = False, overrides: dict[str, Any] | None = None) -> DemoConfig:
-    """The full or quick preset with nested overrides (``{"policy": {"lam": 3}}``) applied on top."""
-    data = QUICK if quick else {}
-    return DemoConfig.model_validate(deep_merge(data, overrides or {}))
+LONG: dict[str, Any] = {
+    "preset": "long",
+    "policy": {"steps": 1500, "seeds": [0, 1, 2]},
+    "eval": {"episodes": 30},
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"full": {}, "quick": QUICK, "long": LONG}
+
+
+def demo_config(quick: bool = False, overrides: dict[str, Any] | None = None, *, preset: str | None = None) -> DemoConfig:
+    """A preset (``quick=True`` is ``preset="quick"``; default full) with nested overrides
+    (``{"policy": {"lam": 3}}``) applied on top."""
+    if quick and preset not in (None, "quick"):
+        raise UserError(f"--quick and --preset {preset} contradict each other; pass one of them")
+    name = "quick" if quick else (preset or "full")
+    if name not in PRESETS:
+        raise UserError(f"unknown demo preset {name!r}; known: {', '.join(PRESETS)}")
+    return DemoConfig.model_validate(deep_merge(PRESETS[name], overrides or {}))

@@ -7,10 +7,13 @@
    fine-tuning set, which it never saw; its quality there is scored against the ground truth. The AFP
    run trains on these predicted masks (``masks="gt"`` uses the ground truth instead, to compare).
 3. The same small policy (the ACT adapter) is fine-tuned twice, same seed, same data order, same budget:
-   direct (``afp.mode=off``, L_AFP only measured) and AFP + one-sided PCGrad.
+   direct (``afp.mode=off``, L_AFP only measured) and AFP + one-sided PCGrad. With several training seeds
+   (``policy.seeds``), steps 3 and 4 run once per seed, into ``seed_<k>`` folders and ``_s<k>`` stages;
+   data and masker are shared (they do not depend on the policy's seed).
 4. Grounding diagnosis (Soft-IoU, EMD against ground-truth masks) on the held-out ID and OOD frames, and
    closed-loop rollouts of both saved policies in ID and OOD scenes (the same scene seeds for both).
-5. One self-contained HTML report plus the JSON behind it (:mod:`afp.demo.report`).
+5. One self-contained HTML report plus the JSON behind it (:mod:`afp.demo.report`; across seeds:
+   :mod:`afp.demo.seeds`).
 """
 
 from __future__ import annotations
@@ -36,18 +39,32 @@ SETTINGS = ("id", "ood")
 class DemoPaths:
     """Where each stage writes (all under one folder, so a report and its evidence travel together)."""
 
-    def __init__(self, out: Path, diag_settings: tuple[str, ...] = SETTINGS, eval_settings: tuple[str, ...] = SETTINGS) -> None:
+    def __init__(self, out: Path, diag_settings: tuple[str, ...] = SETTINGS, eval_settings: tuple[str, ...] = SETTINGS,
+                 *, seed: int | None = None) -> None:
+        """``seed``: one training seed of a several-seed demo; its runs, diagnosis, rollouts and run figures
+        go to ``seed_<k>`` sub-folders (None: one seed, the layout without them)."""
+
+        def per_seed(folder: Path) -> Path:
+            return folder / f"seed_{seed}" if seed is not None else folder
+
         self.out = out
+        self.seed = seed
+        self.eval_settings = tuple(eval_settings)
         self.data = out / "data"
         self.masker_set = self.data / "masker_labelled"
         self.train_set = self.data / "train_id"
         self.diag = {s: self.data / f"heldout_{s}" for s in diag_settings}
         self.masker_run = out / "masker"
         self.predicted_masks = out / "masks_predicted"
-        self.runs = {p: out / "finetune" / p for p in POLICIES}
-        self.diagnose = out / "diagnose"
-        self.evals = {(p, s): out / "eval" / f"{p}_{s}" for p in POLICIES for s in eval_settings}
+        self.runs = {p: per_seed(out / "finetune") / p for p in POLICIES}
+        self.diagnose = per_seed(out / "diagnose")
+        self.evals = {(p, s): per_seed(out / "eval") / f"{p}_{s}" for p in POLICIES for s in eval_settings}
         self.figures = out / "figures"
+        self.run_figures = per_seed(self.figures)  # the training curves and measures of this seed's runs
+
+    def for_seed(self, seed: int) -> "DemoPaths":
+        """The same demo's paths for training seed ``seed`` of a several-seed run."""
+        return DemoPaths(self.out, tuple(self.diag), self.eval_settings, seed=seed)
 
 
 def collect_stage(d: DataPlan, out: Path, episodes: int, seed: int, setting: str,
@@ -124,16 +141,18 @@ def mask_quality(predicted: Path, truth: Path) -> dict[str, Any]:
             "note": "masker never saw these episodes; ground truth from MuJoCo segmentation"}
 
 
-def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str) -> dict[str, Any]:
+def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str, *, seed: int | None = None) -> dict[str, Any]:
+    """Fine-tune ``which`` into ``paths.runs[which]`` with training seed ``seed`` (None: ``cfg.policy.seed``)."""
     from afp.config import FinetuneConfig
     from afp.trainer import finetune
 
     p = cfg.policy
+    seed = p.seed if seed is None else seed
     out = paths.runs[which]
     afp = {"lam": p.lam, "mode": p.mode} if which == "afp" else {"lam": 0.0, "mode": "off", "monitor": True}
     fc = FinetuneConfig(
         adapter=p.adapter, dataset=str(paths.train_set), masks=masks, policy=dict(p.overrides), output_dir=out,
-        steps=p.steps, batch_size=p.batch_size, seed=p.seed, log_every=p.log_every, save_every=max(p.log_every, p.steps // 4),
+        steps=p.steps, batch_size=p.batch_size, seed=seed, log_every=p.log_every, save_every=max(p.log_every, p.steps // 4),
         keep_checkpoints=1, optim={"lr": p.lr}, afp=afp,
     )  # fmt: skip
     from afp.checkpoint import has_checkpoints
@@ -146,7 +165,7 @@ def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str) -
     return {"policy": str(res.policy_dir), "log": str(out / "log.jsonl"), "curves": str(out / "curves.png"),
             "steps": res.steps_done, "projections": res.projections,
             "projection_rate": summary.get("projection_rate"), "first": res.first, "last": res.last,
-            "afp": afp, "masks": masks}
+            "afp": afp, "masks": masks, "seed": seed}
 
 
 def _diagnose_stage(cfg: DemoConfig, paths: DemoPaths, policies: dict[str, str]) -> dict[str, Any]:
@@ -181,6 +200,25 @@ def machine_facts() -> dict[str, Any]:
             "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "cuda": torch.cuda.is_available()}
 
 
+def _seed_tag(seed: int, several: bool) -> str:
+    return f"_s{seed}" if several else ""
+
+
+def stage_names(cfg: DemoConfig) -> list[str]:
+    """Every stage of ``cfg``'s demo, in the order it runs: shared data and masker, then per training seed
+    both fine-tunes, the diagnosis and the rollouts (suffixed ``_s<k>`` only when there are several seeds)."""
+    diag_settings, eval_settings = cfg.diagnosis_settings(), list(dict.fromkeys(cfg.eval.settings))
+    names = ["collect_masker", "collect_train", *(f"collect_heldout_{s}" for s in diag_settings)]
+    if cfg.masks == "predicted":
+        names += ["masker_train", "masks_predict"]
+    seeds = cfg.policy.training_seeds()
+    for k in seeds:
+        tag = _seed_tag(k, len(seeds) > 1)
+        names += [f"finetune_{p}{tag}" for p in POLICIES] + [f"diagnose{tag}"]
+        names += [f"eval_{p}_{s}{tag}" for p in POLICIES for s in eval_settings]
+    return names
+
+
 def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Run (or resume) every stage, then write ``report.html`` and ``report.json`` into ``out``."""
     from afp.atomic import atomic_write_text, storage_errors
@@ -195,8 +233,7 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
     diag_settings, eval_settings = tuple(cfg.diagnosis_settings()), tuple(dict.fromkeys(cfg.eval.settings))
     paths = DemoPaths(out, diag_settings, eval_settings)
     use_masker = cfg.masks == "predicted"
-    total = 2 + len(diag_settings) + (2 if use_masker else 0) + 2 + 1 + len(POLICIES) * len(eval_settings)
-    runner = StageRunner(out, cfg.fingerprint(), total, log=log)  # refuses another demo's folder first
+    runner = StageRunner(out, cfg.fingerprint(), len(stage_names(cfg)), log=log)  # refuses another demo's folder first
     atomic_write_text(out / "demo_config.json", json.dumps(cfg.model_dump(mode="json"), indent=2))
     t_start = time.perf_counter()
     d = cfg.data
@@ -219,19 +256,32 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
         masks = str(paths.predicted_masks)
     else:
         masks = str(paths.train_set / MASK_STORE_DIRNAME)
-    runs = {p: runner.run(f"finetune_{p}", f"fine-tune ACT {p} ({cfg.policy.steps} steps)",
-                          lambda p=p: _finetune_stage(cfg, paths, p, masks)) for p in POLICIES}
-    policies = {p: runs[p]["policy"] for p in POLICIES}
-    diag = runner.run("diagnose", f"grounding and open-loop diagnosis on held-out {', '.join(diag_settings)} frames",
-                      lambda: _diagnose_stage(cfg, paths, policies))
-    evals = {p: {s: runner.run(f"eval_{p}_{s}", f"roll out {p} in {s.upper()} ({cfg.eval.episodes} episodes)",
-                               lambda p=p, s=s: _eval_stage(cfg, paths, p, s, policies[p])) for s in eval_settings}
-             for p in POLICIES}
-    result = {
+    seeds = cfg.policy.training_seeds()
+    several = len(seeds) > 1
+    per_seed: dict[str, dict[str, Any]] = {}
+    for k in seeds:
+        sp = paths.for_seed(k) if several else paths
+        tag, note = _seed_tag(k, several), (f", seed {k}" if several else "")
+        runs = {p: runner.run(f"finetune_{p}{tag}", f"fine-tune ACT {p} ({cfg.policy.steps} steps{note})",
+                              lambda p=p, sp=sp, k=k: _finetune_stage(cfg, sp, p, masks, seed=k)) for p in POLICIES}
+        policies = {p: runs[p]["policy"] for p in POLICIES}
+        diag = runner.run(f"diagnose{tag}",
+                          f"grounding and open-loop diagnosis on held-out {', '.join(diag_settings)} frames{note}",
+                          lambda sp=sp, policies=policies: _diagnose_stage(cfg, sp, policies))
+        evals = {p: {s: runner.run(f"eval_{p}_{s}{tag}", f"roll out {p} in {s.upper()} ({cfg.eval.episodes} episodes{note})",
+                                   lambda p=p, s=s, sp=sp, policies=policies: _eval_stage(cfg, sp, p, s, policies[p]))
+                     for s in eval_settings}
+                 for p in POLICIES}
+        per_seed[str(k)] = {"finetune": runs, "diagnose": diag, "eval": evals}
+    result: dict[str, Any] = {
         "config": cfg.model_dump(mode="json"), "fingerprint": cfg.fingerprint(), "machine": machine_facts(),
-        "collected": collected, "masker": masker, "masks_used": masks, "finetune": runs, "diagnose": diag,
-        "eval": evals, "stages": runner.wall_times(),
-        "wall_seconds_this_invocation": time.perf_counter() - t_start,
+        "collected": collected, "masker": masker, "masks_used": masks,
     }
+    if several:
+        result["per_seed"] = per_seed  # keyed by the seed as a string (JSON keys); the report adds the rest
+    else:
+        result.update(per_seed[str(seeds[0])])
+    result["stages"] = runner.wall_times()
+    result["wall_seconds_this_invocation"] = time.perf_counter() - t_start
     result["stages_total_seconds"] = float(np.sum([s["seconds"] for s in result["stages"]]))
     return build_report(result, paths)

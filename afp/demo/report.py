@@ -249,7 +249,7 @@ def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         {"item": "held-out diagnosis sets", "value": ", ".join(f"{v['episodes']} {k.removeprefix('heldout_')}" for k, v in col.items() if k.startswith("heldout_")) + f" episodes, same seeds from {c['data']['diag_seed']} (same layouts; OOD moves the cue and adds 3-5 distractors)"},
         {"item": "masks the AFP run trains on", "value": "predicted by the masker" if c["masks"] == "predicted" else "ground truth (--masks gt)"},
         {"item": "policy", "value": f"{c['policy']['adapter']} (ACT adapter), overrides {c['policy']['overrides'] or 'none'}"},
-        {"item": "fine-tuning budget (both runs)", "value": f"{c['policy']['steps']} steps, batch {c['policy']['batch_size']}, lr {c['policy']['lr']}, seed {c['policy']['seed']}"},
+        {"item": "fine-tuning budget (both runs)", "value": f"{c['policy']['steps']} steps, batch {c['policy']['batch_size']}, lr {c['policy']['lr']}, " + (f"training seeds {c['policy']['seeds']} (each fine-tunes both policies)" if c["policy"].get("seeds") else f"seed {c['policy']['seed']}")},
         {"item": "AFP run", "value": f"lambda {c['policy']['lam']}, mode {c['policy']['mode']}"},
         {"item": "rollouts", "value": f"{c['eval']['episodes']} per policy and setting, scene seeds {c['eval']['seed']}.. (identical for both policies), horizon {c['eval']['horizon'] or 'task default'}"},
         {"item": "diagnosis", "value": f"{c['eval']['diag_frames']} seeded frames per setting over {c['data']['diag_episodes']} episodes; Soft-IoU, EMD (full and object-only masks), cue/distractor attention share, open-loop action error; 95% bootstrap intervals resampling episodes"},
@@ -258,44 +258,75 @@ def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def _run_figures(run: dict[str, Any], fig: Path) -> dict[str, str]:
+    """One seed's two runs: their training curves and the behavioural measures, drawn into ``fig``."""
+    return {
+        "curves": str(figures.curves_figure({p: Path(r["log"]) for p, r in run["finetune"].items()}, fig / "curves.png")),
+        "measures": str(figures.measures_figure(run["diagnose"]["results"], fig / "measures.png")),
+    }
+
+
+def _fill_run(run: dict[str, Any]) -> None:
+    """Add the tables and verdicts of one seed's runs (``finetune``, ``diagnose``, ``eval``) to ``run``."""
+    run["headline"] = headline(run)
+    run["splits"] = split_rows(run)
+    run["contrasts"] = contrasts(run)
+    run["verdicts"] = verdicts(run)
+
+
 def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
-    """Draw the figures, write ``report.json`` and ``report.html``; return the result with the headline."""
+    """Draw the figures, write ``report.json`` and ``report.html``; return the result with the headline.
+
+    With several training seeds (``result["per_seed"]``) every seed gets the single-seed tables and figures,
+    and ``result["seeds"]`` the across-seed table (:mod:`afp.demo.seeds`) whose verdicts lead the report.
+    """
     cams = result["config"]["data"]["cameras"]
     fig = paths.figures
     predicted = Path(result["masker"]["predict"]["store"]) if result.get("masker") else None
     result["figures"] = {
         "scenes": str(figures.scenes_figure({s: paths.diag[s] for s in ("id", "ood")}, cams, fig / "scenes.png")),
         "masks": str(figures.masks_figure(paths.train_set, predicted, cams, fig / "masks.png")),
-        "curves": str(figures.curves_figure({p: Path(r["log"]) for p, r in result["finetune"].items()}, fig / "curves.png")),
     }
-    result["figures"]["measures"] = str(figures.measures_figure(result["diagnose"]["results"], fig / "measures.png"))
-    result["headline"] = headline(result)
-    result["splits"] = split_rows(result)
-    result["contrasts"] = contrasts(result)
-    result["verdicts"] = verdicts(result)
+    if "per_seed" not in result:
+        result["figures"].update(_run_figures(result, fig))
+        _fill_run(result)
+        return write_report(paths.out, result, render_html)
+    from afp.demo.seeds import across_seeds, seed_verdicts
+
+    for k, run in result["per_seed"].items():
+        run["figures"] = _run_figures(run, paths.for_seed(int(k)).run_figures)
+        _fill_run(run)
+    result["seeds"] = across_seeds(result["per_seed"], list(dict.fromkeys(result["config"]["eval"]["settings"])))
+    result["seeds"]["verdicts"] = result["verdicts"] = seed_verdicts(result["seeds"])
     return write_report(paths.out, result, render_html)
 
 
-def render_html(result: dict[str, Any]) -> str:
-    c = result["config"]
-    parts = page_start("afp demo report", "afp demo: does AFP reduce shortcut learning here?", result,
-                       "a handful of episodes and optimiser steps. It checks that the pipeline runs end to end; "
-                       "its numbers say nothing about AFP.")
-    parts.append("<h2>Headline: direct vs AFP</h2>" + _table(result["headline"]))
+def _headline_parts(run: dict[str, Any], title: str) -> list[str]:
+    parts = [f"<h2>{html.escape(title)}</h2>" + _table(run["headline"])]
     parts.append("<p class='note'>Soft-IoU (higher is better) and EMD in token cells (lower is better) against ground-truth "
                  "masks (objects + robot; 'object': the task objects alone) on held-out frames: mean [95% interval, bootstrap over episodes]. "
                  "Action error: open-loop, lower is better. Success: successes/rollouts = rate [Wilson 95% interval]. "
                  "PCGrad trigger rate: fraction of AFP steps whose gradients conflicted and were projected.</p>")
-    parts.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in result["verdicts"]) + "</ul>")
-    parts.append("<h2>Behaviour under shift: ID, OOD and its parts</h2>" + _table(result["splits"]))
+    parts.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in run["verdicts"]) + "</ul>")
+    return parts
+
+
+def _shift_parts(run: dict[str, Any], measures_png: str, suffix: str) -> list[str]:
+    parts = [f"<h2>Behaviour under shift: ID, OOD and its parts{html.escape(suffix)}</h2>" + _table(run["splits"])]
     parts.append("<p class='note'>Held-out demonstrations with the same scene seeds in every setting (the same layouts). "
                  "ood_cue: the cue moved, no distractors; ood_distractors: distractors, the cue at its ID place; ood: both. "
                  "Action error: the policy's open-loop L1 on normalised actions against the scripted expert's action chunk. "
                  "Cue/distractor share: attention mass on those pixels; cue area: what uniform attention would put there. "
                  "Gap to ID: paired over episodes. Every interval resamples episodes (2000 bootstrap draws), never frames.</p>")
-    parts.append(_img(result["figures"]["measures"], "behavioural measures"))
-    parts.append("<h2>AFP minus direct, paired</h2>" + _table(_contrast_rows(result["contrasts"])))
-    parts.append("<h2>Setup</h2>" + _table(_setup_rows(result)))
+    parts.append(_img(measures_png, "behavioural measures"))
+    parts.append(f"<h2>AFP minus direct, paired{html.escape(suffix)}</h2>" + _table(_contrast_rows(run["contrasts"])))
+    return parts
+
+
+def _shared_parts(result: dict[str, Any]) -> list[str]:
+    """Setup, scenes and masks: what every run (and every seed) shares."""
+    c = result["config"]
+    parts = ["<h2>Setup</h2>" + _table(_setup_rows(result))]
     parts.append("<h2>Scenes: ID and OOD</h2>" + _img(result["figures"]["scenes"], "scenes"))
     mk = result.get("masker")
     if mk:
@@ -306,22 +337,75 @@ def render_html(result: dict[str, Any]) -> str:
                      f"Soft-IoU vs ground truth {_fmt_ci(q['soft_iou'])}, mean absolute error {_fmt_ci(q['mae'], 4)} over {q['frames']} frames. "
                      f"Prediction speed {mk['predict']['frames_per_second']:.1f} frames/s.</p>")
     parts.append(_img(result["figures"]["masks"], "masks"))
-    parts.append("<h2>Attention: where each policy looks</h2><p class='note'>Per camera: ground-truth mask, then the policy's "
-                 "image-token attention (averaged over decoder layers, heads and action queries), on the same held-out frames "
-                 "for both policies; ID and OOD side by side.</p>" + _img(result["diagnose"]["overlays"], "attention overlays"))
-    parts.append("<h2>Training curves</h2>" + _img(result["figures"]["curves"], "curves"))
-    parts.append("<h2>Closed-loop rollouts</h2><p class='note'>Each strip: evenly spaced agentview frames of one rollout; the bar "
+    return parts
+
+
+def _run_picture_parts(run: dict[str, Any], curves_png: str, suffix: str) -> list[str]:
+    """Attention overlays, training curves and rollout strips of one seed's two runs."""
+    s_ = html.escape(suffix)
+    parts = [f"<h2>Attention: where each policy looks{s_}</h2><p class='note'>Per camera: ground-truth mask, then the policy's "
+             "image-token attention (averaged over decoder layers, heads and action queries), on the same held-out frames "
+             "for both policies; ID and OOD side by side.</p>" + _img(run["diagnose"]["overlays"], "attention overlays")]
+    parts.append(f"<h2>Training curves{s_}</h2>" + _img(curves_png, "curves"))
+    parts.append(f"<h2>Closed-loop rollouts{s_}</h2><p class='note'>Each strip: evenly spaced agentview frames of one rollout; the bar "
                  "under it is green for success, red for failure.</p>")
-    for p, per in result["eval"].items():
+    for p, per in run["eval"].items():
         for s, e in per.items():
             parts.append(f"<h3>{html.escape(p)} — {s.upper()}: {html.escape(_fmt_rate(e))}</h3>")
             for label, strip in figures.rollout_strips(e, 2):
                 parts.append(f"<div class='strip'><div class='note'>{html.escape(label)}</div>{_img(strip, label)}</div>")
+    return parts
+
+
+def _seeds_parts(result: dict[str, Any]) -> list[str]:
+    from afp.demo.seeds import pooled_rows, seed_rows
+    from afp.diagnose.stats import MIN_UNITS
+
+    sec = result["seeds"]
+    parts = [f"<h2>Across {sec['n']} training seeds: direct vs AFP</h2>" + _table(seed_rows(sec))]
+    parts.append("<p class='note'>Each seed fine-tunes both policies once (same data, same budget; the seed sets initial "
+                 "weights and batch order). Per seed: that seed's mean, as in its headline below. Mean [95% t-interval]: "
+                 "Student's t over the seeds' values (n - 1 degrees of freedom; t = 4.303 for 3 seeds, 12.71 for 2): it "
+                 "resamples training seeds, not frames or episodes. 'AFP - direct': the difference per seed, paired on the "
+                 "seed. Verdicts claim a difference only where the two policies' intervals do not overlap and rest on at "
+                 f"least {MIN_UNITS} seeds.</p>")
+    parts.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in result["verdicts"]) + "</ul>")
+    if sec["success_pooled"]:
+        parts.append("<h3>Success pooled over seeds, paired</h3>" + _table(pooled_rows(sec)))
+        parts.append("<p class='note'>AFP minus direct success on every (training seed, scene seed) pair both were rolled out "
+                     "on: paired bootstrap interval and exact McNemar p-value on the discordant pairs. This interval resamples "
+                     "rollouts and treats the seeds' rollouts as independent; the across-seed success rows above are the ones "
+                     "that account for the spread between seeds.</p>")
+    return parts
+
+
+def _tail_parts(result: dict[str, Any]) -> list[str]:
     times = [{"stage": s["title"], "seconds": f"{s['seconds']:.1f}"} for s in result["stages"]]
     times.append({"stage": "total (all stages)", "seconds": f"{result['stages_total_seconds']:.1f}"})
-    parts.append("<h2>Wall time per stage</h2>" + _table(times))
-    parts.append("<h2>Reproduce</h2><p>The full configuration is in <code>report.json</code> (<code>config</code>) and "
-                 f"<code>demo_config.json</code>; fingerprint <code>{result['fingerprint']}</code>. "
-                 "Every stage's outputs (datasets, masker, both runs with logs and checkpoints, diagnosis, rollouts) are in this folder.</p>")
-    parts.append("</body></html>")
+    return ["<h2>Wall time per stage</h2>" + _table(times),
+            "<h2>Reproduce</h2><p>The full configuration is in <code>report.json</code> (<code>config</code>) and "
+            f"<code>demo_config.json</code>; fingerprint <code>{result['fingerprint']}</code>. "
+            "Every stage's outputs (datasets, masker, both runs with logs and checkpoints, diagnosis, rollouts) are in this folder.</p>",
+            "</body></html>"]
+
+
+def render_html(result: dict[str, Any]) -> str:
+    parts = page_start("afp demo report", "afp demo: does AFP reduce shortcut learning here?", result,
+                       "a handful of episodes and optimiser steps. It checks that the pipeline runs end to end; "
+                       "its numbers say nothing about AFP.")
+    if "per_seed" not in result:
+        figs = result["figures"]
+        parts += _headline_parts(result, "Headline: direct vs AFP")
+        parts += _shift_parts(result, figs["measures"], "")
+        parts += _shared_parts(result)
+        parts += _run_picture_parts(result, figs["curves"], "")
+    else:
+        parts += _seeds_parts(result)
+        parts += _shared_parts(result)
+        for k, run in result["per_seed"].items():
+            suffix = f" (training seed {k})"
+            parts += _headline_parts(run, f"Headline: direct vs AFP{suffix}")
+            parts += _shift_parts(run, run["figures"]["measures"], suffix)
+            parts += _run_picture_parts(run, run["figures"]["curves"], suffix)
+    parts += _tail_parts(result)
     return "\n".join(parts)

@@ -98,6 +98,8 @@ class StudyConfig(_Strict):
             raise ValueError(f"reference arm {self.reference!r} is not among the arms {names}")
         if any(a.sink_aware for a in self.arms) and "direct" not in names:
             raise ValueError("a sink_aware arm needs the 'direct' arm (its sinks are estimated from the direct policy)")
+        if self.policy.seeds is not None:
+            raise ValueError("policy.seeds is an afp demo option; afp study trains every arm with one seed (policy.seed)")
         return self
 
     def fingerprint(self) -> str:

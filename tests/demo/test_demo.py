@@ -1,9 +1,11 @@
-"""`afp demo --quick` end to end (the README's main job, at CI size), its report, resume and bad input."""
+"""`afp demo --quick` end to end (the README's main job, at CI size), its report, resume and bad input; and with two seeds."""
 
 from __future__ import annotations
 
 import json
+import math
 import re
+import shutil
 from pathlib import Path
 
 import pytest
@@ -11,6 +13,7 @@ from typer.testing import CliRunner
 
 from afp.cli.main import app
 from afp.demo.config import demo_config
+from afp.demo.pipeline import stage_names
 from afp.demo.report import verdicts
 
 
@@ -137,3 +140,109 @@ def test_rollout_strips_show_a_success_and_a_failure_when_there_are_both(tmp_pat
     picked = rollout_strips({"rollouts": rolls, "out": str(tmp_path)}, 3)
     assert [p.name for _, p in picked] == ["s2.png", "s0.png", "s1.png"]
     assert picked[0][0].startswith("seed 12: success") and "fail" in picked[1][0]
+
+
+# -- several training seeds ------------------------------------------------------------------------------
+TWO_SEEDS = ["--set", "policy.seeds=[0,1]"]
+
+
+@pytest.fixture(scope="module")
+def two_seed_demo(quick_demo, tmp_path_factory) -> tuple[Path, str]:
+    """``afp demo --quick --set policy.seeds=[0,1]``, its shared stages taken from the one-seed quick demo.
+
+    Data and masker do not depend on the policy seed, so the one-seed run's (copied with their stage records,
+    under this config's fingerprint) are what this run would make; only the per-seed stages run here, which
+    keeps the added test time to the two seeds' fine-tunes, diagnoses and rollouts.
+    """
+    src, _ = quick_demo
+    out = tmp_path_factory.mktemp("demo_seeds") / "two_seeds"
+    out.mkdir()
+    cfg = demo_config(quick=True, overrides={"policy": {"seeds": [0, 1]}, "masks": "predicted"})
+    for folder in ("data", "masker", "masks_predicted"):
+        shutil.copytree(src / folder, out / folder)
+    record = json.loads((src / "stages.json").read_text().replace(str(src), str(out)))
+    shared = [n for n in stage_names(cfg) if n.startswith(("collect_", "masker_", "masks_"))]
+    (out / "stages.json").write_text(json.dumps({"fingerprint": cfg.fingerprint(),
+                                                 "stages": {n: record["stages"][n] for n in shared}}))
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out), *TWO_SEEDS])
+    assert r.exit_code == 0, r.output
+    assert r.output.count("done earlier") == len(shared) == 8
+    return out, r.output
+
+
+def _same(a: float | None, b: float | None) -> bool:
+    return (a is None and b is None) or a == b or (a is not None and b is not None and math.isnan(a) and math.isnan(b))
+
+
+def _stage_value(stages: dict, label: str, seed: str, policy: str) -> float:
+    """The value behind an across-seed row, read from that seed's own stage record."""
+    if label.startswith("success "):
+        return stages[f"eval_{policy}_{label.split()[1].lower()}_s{seed}"]["result"]["success_rate"]
+    diag = stages[f"diagnose_s{seed}"]["result"]
+    if label == "action error gap OOD-ID":
+        return diag["gaps"][policy]["ood"]["action_error"]["mean"]
+    name, setting = label.rsplit(" ", 1)
+    m = {"Soft-IoU": "soft_iou", "object Soft-IoU": "object_soft_iou", "EMD": "emd", "action error": "action_error",
+         "cue share": "cue_share"}[name]
+    return diag["results"][policy][setting.lower()][m]["mean"]
+
+
+def test_two_seeds_run_per_seed_stages_into_per_seed_folders(two_seed_demo):
+    out, output = two_seed_demo
+    cfg = demo_config(quick=True, overrides={"policy": {"seeds": [0, 1]}})
+    stages = json.loads((out / "stages.json").read_text())["stages"]
+    assert list(stages) == stage_names(cfg) and len(stages) == 8 + 2 * 7
+    for k in (0, 1):
+        for p in ("direct", "afp"):
+            assert (out / "finetune" / f"seed_{k}" / p / "summary.json").is_file()
+            assert stages[f"finetune_{p}_s{k}"]["result"]["seed"] == k
+            for s in ("id", "ood"):
+                assert Path(stages[f"eval_{p}_{s}_s{k}"]["result"]["out"]) == out / "eval" / f"seed_{k}" / f"{p}_{s}"
+        assert (out / "diagnose" / f"seed_{k}" / "report.json").is_file()
+        assert (out / "figures" / f"seed_{k}" / "curves.png").is_file()
+    assert not (out / "finetune" / "direct").exists() and not (out / "diagnose" / "report.json").exists()
+    assert "across training seeds" in output
+
+
+def test_across_seed_section_repeats_the_per_seed_values_and_their_mean(two_seed_demo):
+    out, _ = two_seed_demo
+    report = json.loads((out / "report.json").read_text())
+    stages = json.loads((out / "stages.json").read_text())["stages"]
+    sec = report["seeds"]
+    assert sec["training_seeds"] == [0, 1] and sec["n"] == 2 and list(report["per_seed"]) == ["0", "1"]
+    assert set(sec["measures"]) == {f"{m} {s}" for m in ("Soft-IoU", "object Soft-IoU", "EMD", "action error", "cue share")
+                                    for s in ("ID", "OOD")} | {"action error gap OOD-ID", "success ID", "success OOD"}
+    for label, row in sec["measures"].items():
+        for p in ("direct", "afp"):
+            per = row[p]["per_seed"]
+            assert all(_same(per[k], _stage_value(stages, label, k, p)) for k in ("0", "1")), (label, p)
+            finite = [v for v in per.values() if v is not None and not math.isnan(v)]
+            if len(finite) == 2:
+                assert row[p]["mean"] == pytest.approx(sum(finite) / 2) and row[p]["t"] == pytest.approx(12.7062, abs=1e-4)
+    for k in ("0", "1"):  # the per-seed headline shows the same numbers
+        v = sec["measures"]["Soft-IoU ID"]["afp"]["per_seed"][k]
+        assert report["per_seed"][k]["headline"][1]["Soft-IoU ID"].startswith(f"{v:.3f} [")
+    for s in ("id", "ood"):
+        pooled = sec["success_pooled"][s]
+        assert pooled["pairs"] == 2 and pooled["afp"]["rollouts"] == 2  # 1 scene seed x 2 training seeds
+        assert pooled["afp"]["successes"] == sum(stages[f"eval_afp_{s}_s{k}"]["result"]["successes"] for k in (0, 1))
+    assert report["verdicts"] == sec["verdicts"] and all(
+        "fewer than 3 seeds" in v for v in sec["verdicts"] if " across " in v)  # two seeds never decide
+    html = (out / "report.html").read_text()
+    assert "Across 2 training seeds" in html and "(training seed 1)" in html and "not produced" not in html
+
+
+def test_two_seed_rerun_resumes_every_stage(two_seed_demo):
+    out, _ = two_seed_demo
+    before = json.loads((out / "stages.json").read_text())
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(out), *TWO_SEEDS])
+    assert r.exit_code == 0, r.output
+    assert r.output.count("done earlier") == 22 and " ...\n" not in r.output
+    assert json.loads((out / "stages.json").read_text()) == before
+
+
+def test_preset_option_names_its_mistakes(tmp_path):
+    r = CliRunner().invoke(app, ["demo", "--quick", "--preset", "long", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "contradict" in r.output
+    r = CliRunner().invoke(app, ["demo", "--preset", "huge", "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "huge" in r.output and "long" in r.output
