@@ -113,11 +113,13 @@ def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:
 
 
 def _predict_stage(cfg: DemoConfig, paths: DemoPaths, checkpoint: str) -> dict[str, Any]:
-    from afp.masker.predict import predict_dataset
+    from afp.masker.predict import predict_dataset, verify_store
 
     res = predict_dataset(checkpoint, paths.train_set, out=paths.predicted_masks, overwrite=False)
     quality = mask_quality(paths.predicted_masks, paths.train_set / MASK_STORE_DIRNAME)
-    return {"store": str(paths.predicted_masks), "frames": res.frames, "frames_per_second": res.frames_per_second,
+    # The store's frames, not this invocation's: a resumed prediction skips the episodes already written.
+    frames = verify_store(paths.predicted_masks, paths.train_set).frames
+    return {"store": str(paths.predicted_masks), "frames": frames, "frames_per_second": res.frames_per_second,
             "quality_vs_ground_truth": quality}
 
 

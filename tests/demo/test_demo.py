@@ -246,3 +246,20 @@ def test_preset_option_names_its_mistakes(tmp_path):
     assert r.exit_code == 2 and "contradict" in r.output
     r = CliRunner().invoke(app, ["demo", "--preset", "huge", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "huge" in r.output and "long" in r.output
+
+
+def test_a_resumed_mask_prediction_reports_the_stores_frames(quick_demo, tmp_path):
+    """The demo fault campaign killed a demo inside its prediction stage: the resumed stage reported only the
+    frames it predicted itself (312 of 474). It reports the store's frames, whatever was skipped."""
+    from afp.demo.pipeline import DemoPaths, _predict_stage
+
+    src, _ = quick_demo
+    stages = json.loads((src / "stages.json").read_text())["stages"]
+    paths = DemoPaths(tmp_path / "demo")
+    for folder in ("data", "masker", "masks_predicted"):
+        shutil.copytree(src / folder, paths.out / folder, symlinks=True)
+    first = sorted(paths.predicted_masks.glob("episode_*.safetensors"))[0]
+    first.unlink()  # as if the kill came before this episode was written
+    res = _predict_stage(demo_config(quick=True), paths, stages["masker_train"]["result"]["checkpoint"].replace(str(src), str(paths.out)))
+    assert res["frames"] == stages["masks_predict"]["result"]["frames"] > 0
+    assert first.exists()
