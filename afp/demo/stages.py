@@ -27,13 +27,17 @@ class DemoStateError(UserError, RuntimeError):
 
 
 STAGES_FILE = "stages.json"
+#: Files a demo or study writes (atomically) at the top of its folder.
+TOP_LEVEL_FILES = (STAGES_FILE, "report.json", "report.html", "demo_config.json", "study_config.json")
 
 
 class StageRunner:
     def __init__(self, out: Path, fingerprint: str, total: int, log: Callable[[str], None] = print) -> None:
         self.out = out
         self.path = out / STAGES_FILE
-        remove_stale_temps(out, (f".{STAGES_FILE}.",))
+        # The atomic writer's temporaries (".NAME.xxxxxxxx.tmp") of the files written into the folder itself:
+        # a SIGKILL during a write leaves one (the demo fault campaign found `.report.json.*.tmp`).
+        remove_stale_temps(out, tuple(f".{name}." for name in TOP_LEVEL_FILES))
         self.total = total
         self.log = log
         self.index = 0

@@ -133,7 +133,9 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
     if fresh and out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "study_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    from afp.atomic import atomic_write_text
+
+    atomic_write_text(out / "study_config.json", json.dumps(cfg.model_dump(mode="json"), indent=2))
     settings = cfg.diagnosis_settings()
     paths = StudyPaths(out, settings)
     arms = _ordered_arms(cfg)

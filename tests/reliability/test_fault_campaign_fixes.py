@@ -132,3 +132,19 @@ def test_a_kill_inside_the_final_policy_save_leaves_no_temporary(tmp_path: Path,
     assert any(".policy.writing" in m for m in messages)
     got = load_file(str(out / "policy" / "model.safetensors"))
     assert all(torch.equal(ref[k], got[k]) for k in ref)
+
+
+def test_atomic_temporaries_a_kill_left_in_a_demo_folder_are_removed(tmp_path: Path) -> None:
+    """The demo --quick campaign killed a demo while it wrote report.json: the atomic writer's
+    ``.report.json.xxxxxxxx.tmp`` stayed for good. The stage runner (demo and study) removes such leftovers."""
+    from afp.demo.stages import StageRunner
+
+    out = tmp_path / "demo"
+    out.mkdir()
+    left = [out / ".report.json.pvmx4x2r.tmp", out / ".stages.json.op9wy9kf.tmp", out / ".report.html.a1b2c3d4.tmp",
+            out / ".demo_config.json.zz9x8y7w.tmp"]
+    for p in left:
+        p.write_text("{half")
+    (out / "report.json").write_text("{}")
+    StageRunner(out, "f" * 16, 1, log=lambda m: None)
+    assert sorted(p.name for p in out.iterdir()) == ["report.json"]
