@@ -38,6 +38,11 @@ class ScheduleConfig(_Strict):
     min_lr_ratio: float = Field(0.0, ge=0, le=1)
 
 
+def _yaml_off(v: Any) -> Any:
+    """YAML 1.1 reads a bare ``off`` as False; ``mode: off`` / ``--set amp=off`` must mean what they say."""
+    return "off" if v is False else v
+
+
 class AFPConfig(_Strict):
     """The grounding loss and how it is combined with the action loss."""
 
@@ -58,8 +63,7 @@ class AFPConfig(_Strict):
     @field_validator("mode", mode="before")
     @classmethod
     def _yaml_off(cls, v: Any) -> Any:
-        # YAML 1.1 reads a bare `off` as False; `mode: off` must mean what it says.
-        return "off" if v is False else v
+        return _yaml_off(v)
 
     @property
     def active(self) -> bool:
@@ -114,7 +118,7 @@ class FinetuneConfig(_Strict):
     @field_validator("amp", mode="before")
     @classmethod
     def _amp_yaml_off(cls, v: Any) -> Any:
-        return "off" if v is False else v  # `--set amp=off`: YAML 1.1 reads a bare off as False
+        return _yaml_off(v)
 
     @field_validator("device")
     @classmethod

@@ -238,6 +238,16 @@ def step_shards(step: int, batch_size: int, n: int, seed: int, *, accum: int = 1
     return out
 
 
+#: Key of a micro-batch's per-sample seeds (a list of ints), added by :class:`ShardedStepBatches`.
+SAMPLE_SEEDS_KEY = "afp.sample_seeds"
+
+
+def sample_seed(seed: int, step: int, position: int) -> int:
+    """The seed of the sample at ``position`` of step ``step``'s global batch (in [0, 2**63))."""
+    state = np.random.SeedSequence([seed & (2**64 - 1), step, position, 0x5EED]).generate_state(1, np.uint64)[0]
+    return int(state) >> 1
+
+
 class ShardedStepBatches(StepBatches):
     """Item ``k``: this rank's micro-batches of step ``first_step + k``, ``{"indices": [[...]], "micro": [batch]}``.
 
@@ -264,12 +274,3 @@ class ShardedStepBatches(StepBatches):
             micro.append(batch)
         return {"indices": shards, "micro": micro}
 
-
-#: Key of a micro-batch's per-sample seeds (a list of ints), added by :class:`ShardedStepBatches`.
-SAMPLE_SEEDS_KEY = "afp.sample_seeds"
-
-
-def sample_seed(seed: int, step: int, position: int) -> int:
-    """The seed of the sample at ``position`` of step ``step``'s global batch (in [0, 2**63))."""
-    state = np.random.SeedSequence([seed & (2**64 - 1), step, position, 0x5EED]).generate_state(1, np.uint64)[0]
-    return int(state) >> 1

@@ -12,7 +12,6 @@ import json
 import math
 import os
 import random
-import shutil
 import signal
 import threading
 import time
@@ -508,9 +507,8 @@ def _finetune(cfg: FinetuneConfig, ctx: DistContext, *, resume: bool, progress: 
     policy_dir = out / "policy"
     # Written beside, synced, then renamed in one step: a kill mid-save leaves the old folder (or none) and a
     # `.policy.writing` that the next start removes, never a half-written policy or a writer's temporary.
+    # (A `.policy.writing` left by an earlier kill was removed at start, with the other stale temporaries.)
     with storage_errors(policy_dir), replacing_dir(out / _POLICY_WRITING, policy_dir) as tmp:
-        if tmp.exists():
-            shutil.rmtree(tmp)
         adapter.save_policy(policy, str(tmp))
         fsync_tree(tmp)
     fsync_dir(out)
