@@ -202,6 +202,10 @@ def run_load(url: str, *, clients: int = 8, seconds: float = 10.0, seed: int = 0
                 st2, png = _request(host, port, "GET", f"/files/out/{episode_files}/alpha/{f:05d}.png", {}, None)
                 from PIL import Image
 
+                if st2 not in (200, 404):  # a save in between may remove the file (404), never fail it
+                    res.reads["error"] += 1
+                    res.failures.append(f"reader: alpha frame {f} answered {st2}: {png[:200]!r}")
+                    continue
                 whole = (st == 200 and meta.get("n_frames") == n_frames and
                          (st2 == 404 or Image.open(io.BytesIO(png)).size == (w, h)))
                 res.reads["whole" if whole else "torn"] += 1

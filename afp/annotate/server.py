@@ -12,6 +12,8 @@ from __future__ import annotations
 import io
 import json
 import mimetypes
+import os
+import stat
 import threading
 import time
 import traceback
@@ -282,11 +284,20 @@ class Handler(BaseHTTPRequestHandler):
             root = root.parent
         raw = urlparse(self.path).path.split("/", 3)[3] if self.path.count("/") >= 3 else ""
         p = safe_path(root, raw)
-        if not p.is_file():
-            raise _HttpError(404, f"no file {raw!r}")
-        if p.stat().st_size > 256 << 20:
-            raise _HttpError(413, "file too large to serve")
-        self._send(200, p.read_bytes(), mimetypes.guess_type(p.name)[0] or "application/octet-stream")
+        # One open, then fstat and read on that descriptor: a save swaps the episode folder with renames,
+        # so a path checked first and opened later can vanish in between (that was a 500, not a 404).
+        try:  # O_NONBLOCK: a FIFO planted in the folder must not hang the handler
+            f = os.fdopen(os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb")
+        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+            raise _HttpError(404, f"no file {raw!r}") from None
+        with f:
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode):
+                raise _HttpError(404, f"no file {raw!r}")
+            if st.st_size > 256 << 20:
+                raise _HttpError(413, "file too large to serve")
+            body = f.read()
+        self._send(200, body, mimetypes.guess_type(p.name)[0] or "application/octet-stream")
 
     def get_state(self, parts: list[str], q: dict) -> None:
         app = self.app

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from pathlib import Path
@@ -160,3 +162,68 @@ def test_cli_user_errors_exit_cleanly(frames_dir: Path, tmp_path: Path) -> None:
     assert r.exit_code == 2 and "--sam2-checkpoint" in r.output
     r = runner.invoke(app, ["annotate", str(frames_dir), "--port", "70000"])
     assert r.exit_code == 2 and "--port" in r.output
+
+
+
+def test_reads_racing_folder_swaps_get_the_file_or_a_404(client: Client) -> None:
+    """A save swaps the episode folder with renames; a read caught between them gets 404, never a 500.
+
+    The CI run that found this saw one 500 in 366 reads under 8 clients; here a thread swaps a folder
+    in a tight loop while 1500 reads race it, so the window between checking a path and reading it is hit.
+    """
+    parent = client.app.out_dir / "kitchen"
+    (parent / "ep").mkdir(parents=True)
+    (parent / "ep" / "a.bin").write_bytes(b"A" * 4096)
+    stop = threading.Event()
+
+    def swap() -> None:
+        n = 0
+        while not stop.is_set():
+            new = parent / f".ep.tmp-{n}"
+            new.mkdir()
+            (new / "a.bin").write_bytes(b"A" * 4096)
+            old = parent / f".ep.old-{n}"
+            os.replace(parent / "ep", old)
+            os.replace(new, parent / "ep")
+            shutil.rmtree(old)
+            n += 1
+
+    t = threading.Thread(target=swap, daemon=True)
+    t.start()
+    seen: dict[int, int] = {}
+    try:
+        for _ in range(1500):
+            status, body, _ = client.raw("/files/out/kitchen/ep/a.bin")
+            seen[status] = seen.get(status, 0) + 1
+            assert status == 404 or (status == 200 and body == b"A" * 4096), (status, body[:200])
+    finally:
+        stop.set()
+        t.join()
+    assert seen.get(200, 0) > 0, seen
+
+
+def test_a_file_removed_between_check_and_read_is_a_404(client: Client, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A save swaps the episode folder with renames; a read caught between them gets 404, never a 500.
+
+    The rename is made to land exactly after the path check by removing the file inside ``safe_path``
+    (the CI run that found this saw it once in 366 reads under 8 clients).
+    """
+    import afp.annotate.server as server
+
+    target = client.app.out_dir / "kitchen" / "gone.png"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_bytes(b"\x89PNG")
+    assert client.raw("/files/out/kitchen/gone.png")[0] == 200
+    real = server.safe_path
+
+    def check_then_rename(root: Path, rel: str) -> Path:
+        p = real(root, rel)
+        p.unlink(missing_ok=True)
+        return p
+
+    monkeypatch.setattr(server, "safe_path", check_then_rename)
+    status, body, _ = client.raw("/files/out/kitchen/gone.png")
+    assert status == 404 and b"no file" in body, (status, body)
+    monkeypatch.setattr(server, "safe_path", real)
+    (client.app.out_dir / "kitchen" / "adir").mkdir()
+    assert client.raw("/files/out/kitchen/adir")[0] == 404
