@@ -10,7 +10,8 @@ numbers and committed before any AFP run on it.
         --candidate reach700 'data.task=reach_cue' --candidate lift1500 'policy.steps=1500'
 
 A candidate is ``NAME key=value ...`` (``--set`` syntax of ``afp demo``); ``--rollouts`` sets eval.episodes.
-Resumable: a finished candidate (its JSON row) is skipped when rerun into the same ``--out``.
+Resumable: a finished candidate (its JSON row) is skipped when rerun into the same ``--out``. A candidate
+that changes only the rollout plan (``eval.horizon=120``) rolls out an earlier candidate's policy.
 """
 
 from __future__ import annotations
@@ -26,22 +27,40 @@ from afp.demo.config import demo_config
 from afp.demo.pipeline import DemoPaths, _eval_stage, _finetune_stage, collect_stage, machine_facts
 
 
-def run_candidate(name: str, sets: list[str], out: Path, rollouts: int) -> dict:
+def _training_key(config: dict) -> str:
+    """What decides the trained policy: everything but the rollout plan (``eval``) and the preset label."""
+    return json.dumps({k: v for k, v in config.items() if k not in ("eval", "preset")}, sort_keys=True)
+
+
+def run_candidate(name: str, sets: list[str], out: Path, rollouts: int, finished: list[dict]) -> dict:
+    """Collect, fine-tune direct, roll out. A candidate that differs from a finished one only in ``eval.*``
+    (the rollout horizon, say) rolls out that candidate's policy instead of training the same one again."""
     cfg = demo_config(False, parse_set([*sets, f"eval.episodes={rollouts}"]))
     paths = DemoPaths(out / name, eval_settings=("id", "ood"))
-    row: dict = {"name": name, "sets": sets, "config": cfg.model_dump(mode="json"), "wall_s": {}}
-    t0 = time.perf_counter()
-    d = cfg.data
-    row["collect"] = collect_stage(d, paths.train_set, d.train_episodes, d.train_seed, "id")
-    row["wall_s"]["collect"] = round(time.perf_counter() - t0, 1)
-    t0 = time.perf_counter()
-    # AFP off; the ground-truth masks are read only to monitor L_AFP, as in the demo's direct run.
-    ft = _finetune_stage(cfg, paths, "direct", str(paths.train_set / MASK_STORE_DIRNAME))
-    row["finetune"] = {k: ft[k] for k in ("steps", "first", "last")}
-    row["wall_s"]["finetune"] = round(time.perf_counter() - t0, 1)
+    config = cfg.model_dump(mode="json")
+    row: dict = {"name": name, "sets": sets, "config": config, "wall_s": {}}
+    same = [r for r in finished if _training_key(r["config"]) == _training_key(config)
+            and (out / r.get("policy_of", r["name"]) / "finetune" / "direct" / "policy").is_dir()]
+    if same:
+        src = same[0].get("policy_of", same[0]["name"])
+        row["policy_of"] = src
+        row["finetune"] = same[0]["finetune"]
+        policy = str(out / src / "finetune" / "direct" / "policy")
+        print(f"  same training as {src}: rolling out its policy", flush=True)
+    else:
+        t0 = time.perf_counter()
+        d = cfg.data
+        row["collect"] = collect_stage(d, paths.train_set, d.train_episodes, d.train_seed, "id")
+        row["wall_s"]["collect"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        # AFP off; the ground-truth masks are read only to monitor L_AFP, as in the demo's direct run.
+        ft = _finetune_stage(cfg, paths, "direct", str(paths.train_set / MASK_STORE_DIRNAME))
+        row["finetune"] = {k: ft[k] for k in ("steps", "first", "last")}
+        row["wall_s"]["finetune"] = round(time.perf_counter() - t0, 1)
+        policy = ft["policy"]
     for setting in ("id", "ood"):
         t0 = time.perf_counter()
-        ev = _eval_stage(cfg, paths, "direct", setting, ft["policy"])
+        ev = _eval_stage(cfg, paths, "direct", setting, policy)
         row[f"eval_{setting}"] = {k: ev[k] for k in ("successes", "episodes", "success_rate", "wilson95")}
         row[f"eval_{setting}"]["per_episode"] = [bool(r["success"]) for r in ev.get("rollouts", [])]
         row["wall_s"][f"eval_{setting}"] = round(time.perf_counter() - t0, 1)
@@ -63,7 +82,7 @@ def main() -> None:
             print(f"{name}: done, skipped")
             continue
         print(f"== {name}: {' '.join(sets) or '(demo defaults)'}", flush=True)
-        row = run_candidate(name, sets, args.out, args.rollouts)
+        row = run_candidate(name, sets, args.out, args.rollouts, rows)
         rows.append(row)
         i, o = row["eval_id"], row["eval_ood"]
         print(f"{name}: ID {i['successes']}/{i['episodes']}, OOD {o['successes']}/{o['episodes']}, "

@@ -40,9 +40,11 @@ BASE = [*TINY_ACT, "afp.lam=10", "log_every=1", "rank_trace=true", "optim.name=s
         "optim.lr=0.01", "optim.weight_decay=0"]
 
 
-def _args(dataset: Path, out: Path, steps: int, batch: int, sets: list[str]) -> list[str]:
-    return ["finetune", "--adapter", "act", "--dataset", str(dataset), "-o", str(out), "--steps", str(steps),
-            "--batch-size", str(batch), "--no-progress", *sum([["--set", s] for s in [*BASE, *sets]], [])]
+def _args(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], adapter: str = "act",
+          base: list[str] | None = None) -> list[str]:
+    base = BASE if base is None else base
+    return ["finetune", "--adapter", adapter, "--dataset", str(dataset), "-o", str(out), "--steps", str(steps),
+            "--batch-size", str(batch), "--no-progress", *sum([["--set", s] for s in [*base, *sets]], [])]
 
 
 def _env() -> dict[str, str]:
@@ -69,15 +71,16 @@ def _launcher(kind: str) -> list[str]:
 
 
 def _torchrun(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], *extra: str,
-              wait: bool = True, launcher: str = "torchrun") -> subprocess.Popen | subprocess.CompletedProcess:
+              wait: bool = True, launcher: str = "torchrun", adapter: str = "act", base: list[str] | None = None,
+              timeout: float = 240) -> subprocess.Popen | subprocess.CompletedProcess:
     """``torchrun --standalone --nproc-per-node 2 -m afp.cli.main finetune ...`` (stdout+stderr in a log file);
     ``launcher="accelerate"``: the same under ``accelerate launch --multi_gpu --num_processes 2``."""
-    cmd = [*_launcher(launcher), "-m", "afp.cli.main", *_args(dataset, out, steps, batch, sets), *extra]
+    cmd = [*_launcher(launcher), "-m", "afp.cli.main", *_args(dataset, out, steps, batch, sets, adapter, base), *extra]
     logf = open(out.parent / f"{out.name}.{len(list(out.parent.glob(out.name + '.*.log')))}.log", "w")
     proc = subprocess.Popen(cmd, stdout=logf, stderr=subprocess.STDOUT, env=_env(), text=True, cwd=ROOT)
     if not wait:
         return proc
-    proc.wait(timeout=240)
+    proc.wait(timeout=timeout)
     return proc
 
 
@@ -86,9 +89,10 @@ def _log_text(out: Path) -> str:
     return logs[-1].read_text()[-4000:] if logs else ""
 
 
-def _single(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], **kw):
-    cfg = load_config(options={"adapter": "act", "dataset": str(dataset), "output_dir": str(out), "steps": steps,
-                               "batch_size": batch}, sets=[*BASE, *sets])
+def _single(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], adapter: str = "act",
+            base: list[str] | None = None, **kw):
+    cfg = load_config(options={"adapter": adapter, "dataset": str(dataset), "output_dir": str(out), "steps": steps,
+                               "batch_size": batch}, sets=[*(BASE if base is None else base), *sets])
     return finetune(cfg, progress=False, **kw)
 
 

@@ -11,17 +11,14 @@ run the real CLI under torchrun and compare with one process.
 from __future__ import annotations
 
 import json
-import subprocess
 from pathlib import Path
 
 import pytest
 import torch
-from test_torchrun_finetune import _env, _launcher, _log_text, _max_diff, _trace, _weights
+from test_torchrun_finetune import _log_text, _max_diff, _trace, _weights
+from test_torchrun_finetune import _single as _act_single
+from test_torchrun_finetune import _torchrun as _act_torchrun
 
-from afp.config import load_config
-from afp.trainer import finetune
-
-ROOT = Path(__file__).resolve().parents[2]
 # lam balances the tiny build's small AFP gradient against the action gradient, so some steps project.
 BASE = ["policy.tiny=true", "afp.lam=3000", "log_every=1", "rank_trace=true", "optim.name=sgd", "optim.momentum=0",
         "optim.lr=0.01", "optim.weight_decay=0", "save_every=1", "keep_checkpoints=3"]
@@ -29,9 +26,7 @@ STEPS, BATCH = 3, 4
 
 
 def _single(dataset: Path, out: Path, steps: int, batch: int, sets: list[str]):
-    cfg = load_config(options={"adapter": "smolvla", "dataset": str(dataset), "output_dir": str(out), "steps": steps,
-                               "batch_size": batch}, sets=[*BASE, *sets])
-    return finetune(cfg, progress=False, log=lambda m: None)
+    return _act_single(dataset, out, steps, batch, sets, adapter="smolvla", base=BASE, log=lambda m: None)
 
 
 @pytest.fixture(scope="module")
@@ -79,12 +74,8 @@ def test_split_batches_give_the_whole_batch_loss_only_with_per_sample_seeds(toy_
             assert abs(whole - combined) > 1e-3 * abs(whole)
 
 
-def _torchrun(dataset: Path, out: Path, steps: int, batch: int, sets: list[str]) -> subprocess.CompletedProcess:
-    args = ["finetune", "--adapter", "smolvla", "--dataset", str(dataset), "-o", str(out), "--steps", str(steps),
-            "--batch-size", str(batch), "--no-progress", *sum([["--set", s] for s in [*BASE, *sets]], [])]
-    with open(out.parent / f"{out.name}.0.log", "w") as logf:
-        return subprocess.run([*_launcher("torchrun"), "-m", "afp.cli.main", *args], stdout=logf,
-                              stderr=subprocess.STDOUT, env=_env(), text=True, cwd=ROOT, timeout=480)
+def _torchrun(dataset: Path, out: Path, steps: int, batch: int, sets: list[str]):
+    return _act_torchrun(dataset, out, steps, batch, sets, adapter="smolvla", base=BASE, timeout=480)
 
 
 def test_two_ranks_equal_one_process_smolvla(toy_dataset, single, tmp_path) -> None:
