@@ -38,7 +38,7 @@ def run_candidate(name: str, sets: list[str], out: Path, rollouts: int, finished
     cfg = demo_config(False, parse_set([*sets, f"eval.episodes={rollouts}"]))
     paths = DemoPaths(out / name, eval_settings=("id", "ood"))
     config = cfg.model_dump(mode="json")
-    row: dict = {"name": name, "sets": sets, "config": config, "wall_s": {}}
+    row: dict = {"name": name, "sets": sets, "config": config, "machine": machine_facts(), "wall_s": {}}
     same = [r for r in finished if _training_key(r["config"]) == _training_key(config)
             and (out / r.get("policy_of", r["name"]) / "finetune" / "direct" / "policy").is_dir()]
     if same:
