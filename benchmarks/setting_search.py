@@ -39,14 +39,16 @@ def run_candidate(name: str, sets: list[str], out: Path, rollouts: int, finished
     paths = DemoPaths(out / name, eval_settings=("id", "ood"))
     config = cfg.model_dump(mode="json")
     row: dict = {"name": name, "sets": sets, "config": config, "machine": machine_facts(), "wall_s": {}}
-    same = [r for r in finished if _training_key(r["config"]) == _training_key(config)
-            and (out / r.get("policy_of", r["name"]) / "finetune" / "direct" / "policy").is_dir()]
-    if same:
-        src = same[0].get("policy_of", same[0]["name"])
-        row["policy_of"] = src
-        row["finetune"] = same[0]["finetune"]
-        policy = str(out / src / "finetune" / "direct" / "policy")
-        print(f"  same training as {src}: rolling out its policy", flush=True)
+    def policy_of(r: dict) -> Path:  # a reused row points at the candidate that trained its policy
+        return out / r.get("policy_of", r["name"]) / "finetune" / "direct" / "policy"
+
+    same = next((r for r in finished if _training_key(r["config"]) == _training_key(config) and policy_of(r).is_dir()),
+                None)
+    if same is not None:
+        row["policy_of"] = same.get("policy_of", same["name"])
+        row["finetune"] = same["finetune"]
+        policy = str(policy_of(same))
+        print(f"  same training as {row['policy_of']}: rolling out its policy", flush=True)
     else:
         t0 = time.perf_counter()
         d = cfg.data

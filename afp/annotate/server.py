@@ -55,6 +55,29 @@ def safe_path(root: Path, rel: str) -> Path:
     return target
 
 
+MAX_SERVED_FILE = 256 << 20
+
+
+def _read_regular_file(p: Path, missing: str) -> bytes:
+    """The bytes of regular file ``p``, else a 404 saying ``missing`` (413 over ``MAX_SERVED_FILE``).
+
+    One open, then fstat and read on that descriptor: a save swaps the episode folder with renames, so a
+    path checked first and read later can vanish in between (that was a 500, not a 404). ``O_NONBLOCK``:
+    a FIFO planted in a served folder must not hang the handler.
+    """
+    try:
+        f = os.fdopen(os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb")
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise _HttpError(404, missing) from None
+    with f:
+        st = os.fstat(f.fileno())
+        if not stat.S_ISREG(st.st_mode):
+            raise _HttpError(404, missing)
+        if st.st_size > MAX_SERVED_FILE:
+            raise _HttpError(413, "file too large to serve")
+        return f.read()
+
+
 @dataclass
 class Job:
     id: str
@@ -268,12 +291,11 @@ class Handler(BaseHTTPRequestHandler):
 
     def get_static(self, parts: list[str], q: dict) -> None:
         p = safe_path(STATIC_DIR, "/".join(parts[1:]))
-        if not p.is_file():
-            raise _HttpError(404, "not found")
+        body = _read_regular_file(p, "not found")
         ctype = mimetypes.guess_type(p.name)[0] or "application/octet-stream"
         if ctype.startswith("text/") or ctype.endswith("javascript"):
             ctype += "; charset=utf-8"
-        self._send(200, p.read_bytes(), ctype)
+        self._send(200, body, ctype)
 
     def get_file(self, parts: list[str], q: dict) -> None:
         """``/files/source/<rel>`` and ``/files/out/<rel>``: the only way to read files from disk."""
@@ -284,19 +306,7 @@ class Handler(BaseHTTPRequestHandler):
             root = root.parent
         raw = urlparse(self.path).path.split("/", 3)[3] if self.path.count("/") >= 3 else ""
         p = safe_path(root, raw)
-        # One open, then fstat and read on that descriptor: a save swaps the episode folder with renames,
-        # so a path checked first and opened later can vanish in between (that was a 500, not a 404).
-        try:  # O_NONBLOCK: a FIFO planted in the folder must not hang the handler
-            f = os.fdopen(os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0)), "rb")
-        except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
-            raise _HttpError(404, f"no file {raw!r}") from None
-        with f:
-            st = os.fstat(f.fileno())
-            if not stat.S_ISREG(st.st_mode):
-                raise _HttpError(404, f"no file {raw!r}")
-            if st.st_size > 256 << 20:
-                raise _HttpError(413, "file too large to serve")
-            body = f.read()
+        body = _read_regular_file(p, f"no file {raw!r}")
         self._send(200, body, mimetypes.guess_type(p.name)[0] or "application/octet-stream")
 
     def get_state(self, parts: list[str], q: dict) -> None:

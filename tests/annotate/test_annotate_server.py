@@ -164,11 +164,10 @@ def test_cli_user_errors_exit_cleanly(frames_dir: Path, tmp_path: Path) -> None:
     assert r.exit_code == 2 and "--port" in r.output
 
 
-
 def test_reads_racing_folder_swaps_get_the_file_or_a_404(client: Client) -> None:
     """A save swaps the episode folder with renames; a read caught between them gets 404, never a 500.
 
-    The CI run that found this saw one 500 in 366 reads under 8 clients; here a thread swaps a folder
+    The CI run that found this saw one 500 in 367 reads under 8 clients; here a thread swaps a folder
     in a tight loop while 1500 reads race it, so the window between checking a path and reading it is hit.
     """
     parent = client.app.out_dir / "kitchen"
@@ -203,11 +202,8 @@ def test_reads_racing_folder_swaps_get_the_file_or_a_404(client: Client) -> None
 
 
 def test_a_file_removed_between_check_and_read_is_a_404(client: Client, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A save swaps the episode folder with renames; a read caught between them gets 404, never a 500.
-
-    The rename is made to land exactly after the path check by removing the file inside ``safe_path``
-    (the CI run that found this saw it once in 366 reads under 8 clients).
-    """
+    """The same race made deterministic: the file is removed right after the path check (inside
+    ``safe_path``), so the read lands after the rename; it is a 404, and so is a folder."""
     import afp.annotate.server as server
 
     target = client.app.out_dir / "kitchen" / "gone.png"
