@@ -4,8 +4,9 @@ Every number the demo's science depends on lives here, is written into the repor
 with ``--set key=value``, so a reader can rerun exactly what produced a report, or vary one thing.
 The full preset is sized for about 15 minutes on 2 CPU cores; ``quick`` only checks that the pipeline
 runs end to end (a few episodes, a few optimiser steps), it says nothing about AFP. ``long`` is the full
-preset with three training seeds, 1500 steps and 30 rollouts per cell, sized (not measured) for <= 2 h on
-2 cores; with several seeds the report adds an across-seed table (:mod:`afp.demo.seeds`).
+preset with three training seeds and 30 rollouts per cell, at the full preset's 700 steps: 1500 steps
+would not fit its 2 h on 2 cores, and more steps did not raise success in any run so far (docs/demo.md).
+With several seeds the report adds an across-seed table (:mod:`afp.demo.seeds`).
 """
 
 from __future__ import annotations
@@ -144,7 +145,7 @@ QUICK: dict[str, Any] = {
 
 LONG: dict[str, Any] = {
     "preset": "long",
-    "policy": {"steps": 1500, "seeds": [0, 1, 2]},
+    "policy": {"seeds": [0, 1, 2]},
     "eval": {"episodes": 30},
 }
 

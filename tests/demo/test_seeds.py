@@ -82,7 +82,7 @@ def test_seed_verdicts_claim_only_what_the_intervals_separate():
 def test_long_preset_and_seeds_leave_the_other_presets_alone():
     long, full, quick = demo_config(preset="long"), demo_config(), demo_config(quick=True)
     assert long.preset == "long" and long.policy.training_seeds() == [0, 1, 2]
-    assert (long.policy.steps, long.eval.episodes) == (1500, 30)
+    assert (long.policy.steps, long.eval.episodes) == (full.policy.steps, 30)
     assert long.data == full.data and long.masker == full.masker and long.policy.lam == full.policy.lam
     assert full.policy.training_seeds() == [0] and full.policy.seeds is None
     assert "seeds" not in full.model_dump(mode="json")["policy"]  # unset: old configs keep their fingerprints
