@@ -29,7 +29,7 @@ from typing import Any, Callable
 import numpy as np
 
 from afp.constants import MASK_STORE_DIRNAME
-from afp.demo.config import DataPlan, DemoConfig
+from afp.demo.config import DataPlan, DemoConfig, MaskerPlan
 from afp.demo.stages import DemoStateError, StageRunner
 
 POLICIES = ("direct", "afp")
@@ -85,61 +85,72 @@ def collect_stage(d: DataPlan, out: Path, episodes: int, seed: int, setting: str
             "instruction": report.instruction}
 
 
-def _masker_train_stage(cfg: DemoConfig, paths: DemoPaths) -> dict[str, Any]:
+def masker_train_stage(m: MaskerPlan, size: int, labelled: Path, run: Path) -> dict[str, Any]:
+    """Train the mask predictor on the ``labelled`` episodes into ``run`` (a stage of the demo and the study;
+    resumes from the last checkpoint there)."""
     from afp.masker.config import load_train_config
     from afp.masker.train import train
 
-    m = cfg.masker
     tc = load_train_config(
         None, [],
-        preset=m.preset, out_dir=str(paths.masker_run), seed=m.seed, epochs=10_000, max_steps=m.max_steps,
+        preset=m.preset, out_dir=str(run), seed=m.seed, epochs=10_000, max_steps=m.max_steps,
         batch_size=m.batch_size, lr=m.lr, lr_drop_epochs=[], save_every=10_000, val_every=10_000,
         keep_checkpoints=1, log_every=5,
         model={"num_frames": m.num_frames, "text_encoder": m.text_encoder},
-        data={"root": str(paths.masker_set), "short_side": cfg.data.size, "crop": False, "val_fraction": 0.25,
+        data={"root": str(labelled), "short_side": size, "crop": False, "val_fraction": 0.25,
               "clips_per_episode": 8, "speed_min": 1.0, "speed_max": 3.0},
     )  # fmt: skip
     from afp.masker.checkpoint import latest_checkpoint
 
     # Not `checkpoints/` existing: a kill inside the first save leaves only a temporary there.
-    if paths.masker_run.exists() and latest_checkpoint(paths.masker_run) is None:
-        shutil.rmtree(paths.masker_run)
-    resume = latest_checkpoint(paths.masker_run) is not None
+    if run.exists() and latest_checkpoint(run) is None:
+        shutil.rmtree(run)
+    resume = latest_checkpoint(run) is not None
     result = train(tc, resume=resume)
     val = result.val or {}
     return {"checkpoint": str(result.checkpoint), "steps": result.steps, "backbone": result.weights_source,
             "val_soft_iou": val.get("soft_iou"), "val_mae": val.get("mae"),
-            "curves": str(paths.masker_run / "curves.png")}
+            "curves": str(run / "curves.png")}
 
 
-def _predict_stage(cfg: DemoConfig, paths: DemoPaths, checkpoint: str) -> dict[str, Any]:
+def predict_stage(checkpoint: str, dataset: Path, store: Path) -> dict[str, Any]:
+    """Predict ``dataset``'s masks into ``store`` and score them against its ground truth (a stage of the
+    demo and the study; a resumed prediction keeps the episodes already written)."""
     from afp.masker.predict import predict_dataset, verify_store
 
-    res = predict_dataset(checkpoint, paths.train_set, out=paths.predicted_masks, overwrite=False)
-    quality = mask_quality(paths.predicted_masks, paths.train_set / MASK_STORE_DIRNAME)
+    res = predict_dataset(checkpoint, dataset, out=store, overwrite=False)
     # The store's frames, not this invocation's: a resumed prediction skips the episodes already written.
-    frames = verify_store(paths.predicted_masks, paths.train_set).frames
-    return {"store": str(paths.predicted_masks), "frames": frames, "frames_per_second": res.frames_per_second,
+    # Verified before it is scored, so a store that does not match its dataset is never reported.
+    frames = verify_store(store, dataset).frames
+    quality = mask_quality(store, dataset / MASK_STORE_DIRNAME)
+    return {"store": str(store), "frames": frames, "frames_per_second": res.frames_per_second,
             "quality_vs_ground_truth": quality}
 
 
 def mask_quality(predicted: Path, truth: Path) -> dict[str, Any]:
-    """Per-frame Soft-IoU and mean absolute error of predicted vs ground-truth masks, mean and 95% CI."""
+    """Soft-IoU and mean absolute error of predicted vs ground-truth masks: the mean over episodes of each
+    episode's mean over its camera frames, with a 95% t-interval over episodes (an episode's frames are not
+    independent, so frames are never the unit the interval resamples)."""
 
     from afp.diagnose.stats import mean_ci
     from afp.mask_store import MaskStore
     from afp.metrics import soft_iou
 
     pred, gt = MaskStore(predicted), MaskStore(truth)
-    ious, maes = [], []
+    ious, maes, frames = [], [], 0
     for ep in gt.episodes():
         want, have = gt.read_episode(ep), pred.read_episode(ep)
+        ep_iou, ep_mae = [], []
         for cam, y in want.items():
             x = have[cam].float().flatten(1)
             y = y.float().flatten(1)
-            ious += soft_iou(x, y, rescale="none").tolist()
-            maes += (x - y).abs().mean(1).tolist()
-    return {"soft_iou": mean_ci(ious), "mae": mean_ci(maes), "frames": len(ious),
+            ep_iou += soft_iou(x, y, rescale="none").tolist()
+            ep_mae += (x - y).abs().mean(1).tolist()
+        frames += len(ep_iou)
+        ious.append(float(np.mean(ep_iou)))
+        maes.append(float(np.mean(ep_mae)))
+    return {"soft_iou": mean_ci(ious), "mae": mean_ci(maes), "frames": frames, "episodes": len(ious),
+            "unit": "episode (mean over its camera frames); frames counts camera frames",
             "note": "masker never saw these episodes; ground truth from MuJoCo segmentation"}
 
 
@@ -252,9 +263,9 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
     masker: dict[str, Any] = {}
     if use_masker:
         masker["train"] = runner.run("masker_train", f"train the mask predictor ({cfg.masker.max_steps} steps)",
-                                     lambda: _masker_train_stage(cfg, paths))
+                                     lambda: masker_train_stage(cfg.masker, d.size, paths.masker_set, paths.masker_run))
         masker["predict"] = runner.run("masks_predict", "predict the fine-tuning set's masks",
-                                       lambda: _predict_stage(cfg, paths, masker["train"]["checkpoint"]))
+                                       lambda: predict_stage(masker["train"]["checkpoint"], paths.train_set, paths.predicted_masks))
         masks = str(paths.predicted_masks)
     else:
         masks = str(paths.train_set / MASK_STORE_DIRNAME)

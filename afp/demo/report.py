@@ -334,7 +334,8 @@ def _shared_parts(result: dict[str, Any]) -> list[str]:
         parts.append("<h2>Masks: the masker's predictions</h2>"
                      f"<p>Masker ({c['masker']['preset']} preset, {mk['train']['steps']} steps, backbone {html.escape(str(mk['train']['backbone']))}) "
                      f"trained on the {result['collected']['masker']['episodes']} labelled episodes only. On the fine-tuning set it never saw: "
-                     f"Soft-IoU vs ground truth {_fmt_ci(q['soft_iou'])}, mean absolute error {_fmt_ci(q['mae'], 4)} over {q['frames']} frames. "
+                     f"Soft-IoU vs ground truth {_fmt_ci(q['soft_iou'])}, mean absolute error {_fmt_ci(q['mae'], 4)} over {q['frames']} camera frames "
+                     f"(95% t-interval over {q.get('episodes', '?')} episodes). "
                      f"Prediction speed {mk['predict']['frames_per_second']:.1f} frames/s.</p>")
     parts.append(_img(result["figures"]["masks"], "masks"))
     return parts

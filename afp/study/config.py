@@ -1,7 +1,7 @@
 """What ``afp study`` runs: shared data and budget, and a list of arms that each change one thing.
 
-An arm is the AFP run of the demo with one change: where its masks come from (ground truth, degraded,
-shuffled, object-weighted), how the loss is combined (PCGrad, weighted, off, lambda, detached
+An arm is the AFP run of the demo with one change: where its masks come from (ground truth, predicted by
+the mask predictor, degraded, shuffled, object-weighted), how the loss is combined (PCGrad, weighted, off, lambda, detached
 normaliser), or an option beyond the paper (an attention-sink-aware target). Every arm trains with the same
 seed, data order and budget, and is evaluated the same way, so differences between arms are the change.
 """
@@ -15,9 +15,9 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from afp.config import deep_merge
-from afp.demo.config import DataPlan, PolicyPlan
+from afp.demo.config import DataPlan, MaskerPlan, PolicyPlan
 
-MaskSource = Literal["gt", "eroded", "dilated", "noisy", "shuffled", "object_weighted"]
+MaskSource = Literal["gt", "predicted", "eroded", "dilated", "noisy", "shuffled", "object_weighted"]
 
 
 class _Strict(BaseModel):
@@ -69,6 +69,7 @@ def default_arms() -> list[ArmSpec]:
     return [
         A(name="direct", mode="off", note="no L_AFP (measured only)"),
         A(name="afp_gt", note="plain AFP: ground-truth masks, PCGrad"),
+        A(name="predicted", masks="predicted", note="the full loop: masks of the mask predictor trained on data.masker_episodes"),
         A(name="weighted", mode="weighted", note="L_act + lam L_AFP, no projection"),
         A(name="lam_1", lam=1.0), A(name="lam_3", lam=3.0), A(name="lam_30", lam=30.0),
         A(name="detached", detach_normaliser=True, note="normaliser sum(a) detached"),
@@ -82,7 +83,8 @@ def default_arms() -> list[ArmSpec]:
 
 class StudyConfig(_Strict):
     preset: Literal["full", "quick"] = "full"
-    data: DataPlan = Field(default_factory=lambda: DataPlan(masker_episodes=2))
+    data: DataPlan = Field(default_factory=DataPlan)
+    masker: MaskerPlan = Field(default_factory=MaskerPlan, description="the mask predictor of a 'predicted' arm (as the demo's)")
     policy: PolicyPlan = Field(default_factory=PolicyPlan)
     eval: StudyEval = Field(default_factory=StudyEval)
     variants: MaskVariants = Field(default_factory=MaskVariants)
@@ -114,12 +116,14 @@ class StudyConfig(_Strict):
 
 QUICK: dict[str, Any] = {
     "preset": "quick",
-    "data": {"size": 64, "train_episodes": 2, "diag_episodes": 1, "workers": 1},
+    "data": {"size": 64, "train_episodes": 2, "masker_episodes": 2, "diag_episodes": 1, "workers": 1},
+    "masker": {"max_steps": 2, "batch_size": 2},
     "policy": {"steps": 6, "batch_size": 2, "log_every": 3,
                "overrides": {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1,
                              "n_decoder_layers": 1, "chunk_size": 4, "n_action_steps": 4}},
     "eval": {"diag_frames": 4, "eval_every": 3, "episodes": 0},
-    "arms": [{"name": "direct", "mode": "off"}, {"name": "afp_gt"}, {"name": "shuffled", "masks": "shuffled"}],
+    "arms": [{"name": "direct", "mode": "off"}, {"name": "afp_gt"}, {"name": "shuffled", "masks": "shuffled"},
+             {"name": "predicted", "masks": "predicted"}],
 }
 
 

@@ -2,8 +2,9 @@
 
 1. Collect the fine-tuning set (with part masks when an arm needs them) and the held-out sets, as the
    demo does (same seeds, so the same layouts in every setting).
-2. Derive the mask stores the arms use (:mod:`afp.study.masks`); estimate attention sinks from the
-   direct arm when an arm is sink-aware (:mod:`afp.study.sinks`).
+2. Derive the mask stores the arms use (:mod:`afp.study.masks`); for a ``predicted`` arm, collect the
+   labelled set, train the mask predictor and predict the fine-tuning set's masks, as the demo does;
+   estimate attention sinks from the direct arm when an arm is sink-aware (:mod:`afp.study.sinks`).
 3. Per arm: fine-tune in segments of ``eval.eval_every`` steps (each segment resumes the last, so the
    run is one run), keep the policy saved at every segment end, and diagnose it open-loop on the held-out
    sets (convergence); roll out the final policy when ``eval.episodes > 0``.
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from afp.constants import MASK_STORE_DIRNAME
-from afp.demo.pipeline import collect_stage, machine_facts
+from afp.demo.pipeline import collect_stage, machine_facts, masker_train_stage, predict_stage
 from afp.demo.stages import StageRunner
 from afp.study.config import ArmSpec, StudyConfig
 
@@ -140,11 +141,12 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
     paths = StudyPaths(out, settings)
     arms = _ordered_arms(cfg)
     ks = checkpoints(cfg)
-    kinds = sorted({a.masks for a in arms} - {"gt"})
+    kinds = sorted({a.masks for a in arms} - {"gt", "predicted"})
+    predicted = any(a.masks == "predicted" for a in arms)
     sink_arms = any(a.sink_aware for a in arms)
     pastes = sorted({a.paste for a in arms if a.paste > 0})
     rollouts = cfg.eval.settings if cfg.eval.episodes > 0 else []
-    total = 1 + len(settings) + len(kinds) + len(pastes) + int(sink_arms) + len(arms) * (2 * len(ks) + len(rollouts))
+    total = 1 + len(settings) + 3 * predicted + len(kinds) + len(pastes) + int(sink_arms) + len(arms) * (2 * len(ks) + len(rollouts))
     runner = StageRunner(out, cfg.fingerprint(), total, log=log)
     t0 = time.perf_counter()
     d = cfg.data
@@ -155,6 +157,17 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
         collected[f"heldout_{s}"] = runner.run(
             f"collect_heldout_{s}", f"collect {d.diag_episodes} held-out {s} episodes",
             lambda s=s: collect_stage(d, paths.diag[s], d.diag_episodes, d.diag_seed, s, ("all",)))
+    masker: dict[str, Any] = {}
+    if predicted:
+        labelled = paths.out / "data" / "masker_labelled"
+        collected["masker"] = runner.run(
+            "collect_masker", f"collect {d.masker_episodes} labelled ID episodes for the masker",
+            lambda: collect_stage(d, labelled, d.masker_episodes, d.masker_seed, "id"))
+        masker["train"] = runner.run("masker_train", f"train the mask predictor ({cfg.masker.max_steps} steps)",
+                                     lambda: masker_train_stage(cfg.masker, d.size, labelled, paths.out / "masker"))
+        masker["predict"] = runner.run(
+            "masks_predict", "predict the fine-tuning set's masks",
+            lambda: predict_stage(masker["train"]["checkpoint"], paths.train, paths.masks / "predicted"))
     masks = {k: runner.run(f"masks_{k}", f"derive the {k} mask store",
                            lambda k=k: derive_store(paths.train, k, paths.masks / k, cfg.variants)) for k in kinds}
     from afp.study.paste import paste_dataset
@@ -184,7 +197,7 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
         "config": cfg.model_dump(mode="json"), "fingerprint": cfg.fingerprint(), "machine": machine_facts(),
         "seeds": {"train_data": d.train_seed, "heldout": d.diag_seed, "policy": cfg.policy.seed, "rollouts": cfg.eval.seed,
                   "mask_variants": cfg.variants.seed, "diagnosis_frames": 0, "bootstrap": 0},
-        "collected": collected, "masks": masks, "sinks": sinks, "arms": results, "checkpoints": ks,
+        "collected": collected, "masker": masker, "masks": masks, "sinks": sinks, "arms": results, "checkpoints": ks,
         "stages": runner.wall_times(), "wall_seconds_this_invocation": time.perf_counter() - t0,
     }
     result["stages_total_seconds"] = float(sum(s["seconds"] for s in result["stages"]))

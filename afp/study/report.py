@@ -159,6 +159,16 @@ def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
     return write_report(paths.out, result, render_html)
 
 
+def _masker_line(masker: dict[str, Any], c: dict[str, Any]) -> str:
+    """What the ``predicted`` arm's masks are worth: the masker's budget and its Soft-IoU against the ground truth."""
+    if not masker:
+        return "not trained (no predicted arm)"
+    q = masker["predict"]["quality_vs_ground_truth"]
+    return (f"{masker['train']['steps']} steps on {c['data']['masker_episodes']} labelled episodes; on the fine-tuning set "
+            f"(never seen) Soft-IoU {_fmt_ci(q['soft_iou'])}, MAE {_fmt_ci(q['mae'])} over {q['frames']} camera frames "
+            f"(95% t-interval over {q.get('episodes', '?')} episodes)")
+
+
 def render_html(result: dict[str, Any]) -> str:
     c = result["config"]
     p = page_start("afp study report", "afp study: mask source, loss design, convergence", result,
@@ -176,6 +186,7 @@ def render_html(result: dict[str, Any]) -> str:
                                                 f"lambda {c['policy']['lam']} unless the arm says otherwise; evaluated at steps {result['checkpoints']}"},
              {"item": "seeds", "value": ", ".join(f"{k} {v}" for k, v in s.items())},
              {"item": "mask variants", "value": ", ".join(f"{k} {v}" for k, v in c["variants"].items())},
+             {"item": "mask predictor", "value": _masker_line(result.get("masker") or {}, c)},
              {"item": "attention sinks", "value": (f"tokens {result['sinks'].get('tokens')} (threshold {result['sinks'].get('threshold')}x uniform)"
                                                     if result.get("sinks") else "not estimated (no sink-aware arm)")},
              {"item": "machine", "value": ", ".join(f"{k} {v}" for k, v in result["machine"].items())},

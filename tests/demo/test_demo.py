@@ -62,6 +62,7 @@ def test_quick_demo_report_holds_the_numbers_and_inline_pictures(quick_demo):
     assert "afp_loss" in direct_run["last"]  # measured (monitor) in the direct run, for the curves
     q = report["masker"]["predict"]["quality_vs_ground_truth"]
     assert q["frames"] > 0 and 0 <= q["soft_iou"]["mean"] <= 1
+    assert q["episodes"] == q["soft_iou"]["n"] == report["collected"]["train"]["episodes"]  # the interval's unit
     assert report["masks_used"].endswith("masks_predicted")
     html = (out / "report.html").read_text()
     assert len(re.findall(r"src='data:image/png;base64,", html)) >= 9  # scenes, masks, overlays, curves, measures, strips
@@ -251,7 +252,7 @@ def test_preset_option_names_its_mistakes(tmp_path):
 def test_a_resumed_mask_prediction_reports_the_stores_frames(quick_demo, tmp_path):
     """The demo fault campaign killed a demo inside its prediction stage: the resumed stage reported only the
     frames it predicted itself (312 of 474). It reports the store's frames, whatever was skipped."""
-    from afp.demo.pipeline import DemoPaths, _predict_stage
+    from afp.demo.pipeline import DemoPaths, predict_stage
 
     src, _ = quick_demo
     stages = json.loads((src / "stages.json").read_text())["stages"]
@@ -260,6 +261,7 @@ def test_a_resumed_mask_prediction_reports_the_stores_frames(quick_demo, tmp_pat
         shutil.copytree(src / folder, paths.out / folder, symlinks=True)
     first = sorted(paths.predicted_masks.glob("episode_*.safetensors"))[0]
     first.unlink()  # as if the kill came before this episode was written
-    res = _predict_stage(demo_config(quick=True), paths, stages["masker_train"]["result"]["checkpoint"].replace(str(src), str(paths.out)))
+    checkpoint = stages["masker_train"]["result"]["checkpoint"].replace(str(src), str(paths.out))
+    res = predict_stage(checkpoint, paths.train_set, paths.predicted_masks)
     assert res["frames"] == stages["masks_predict"]["result"]["frames"] > 0
     assert first.exists()

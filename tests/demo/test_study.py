@@ -23,8 +23,9 @@ def quick_study(tmp_path_factory) -> tuple[Path, str]:
 def test_quick_study_runs_every_arm_and_checkpoint(quick_study):
     out, output = quick_study
     stages = list(json.loads((out / "stages.json").read_text())["stages"])
-    assert stages[:4] == ["collect_train", "collect_heldout_id", "collect_heldout_ood", "masks_shuffled"]
-    for arm in ("direct", "afp_gt", "shuffled"):
+    assert stages[:7] == ["collect_train", "collect_heldout_id", "collect_heldout_ood", "collect_masker", "masker_train",
+                          "masks_predict", "masks_shuffled"]
+    for arm in ("direct", "afp_gt", "shuffled", "predicted"):
         for k in (3, 6):
             assert f"train_{arm}_{k}" in stages and f"evaluate_{arm}_{k}" in stages
     assert stages.index("train_direct_6") < stages.index("train_afp_gt_3")  # direct first
@@ -35,7 +36,7 @@ def test_quick_study_runs_every_arm_and_checkpoint(quick_study):
 def test_quick_study_report_has_table_convergence_and_seeds(quick_study):
     out, _ = quick_study
     rep = json.loads((out / "report.json").read_text())
-    assert [r["arm"] for r in rep["table"]] == ["direct", "afp_gt", "shuffled"]
+    assert [r["arm"] for r in rep["table"]] == ["direct", "afp_gt", "shuffled", "predicted"]
     assert rep["checkpoints"] == [3, 6] and rep["seeds"]["policy"] == 0 and rep["seeds"]["heldout"] == 2000
     direct, afp = rep["arms"]["direct"], rep["arms"]["afp_gt"]
     assert direct["segments"][-1]["afp"]["mode"] == "off" and afp["segments"][-1]["afp"]["mode"] == "pcgrad"
@@ -48,12 +49,18 @@ def test_quick_study_report_has_table_convergence_and_seeds(quick_study):
     # the control's masks come from other episodes, recorded in its recipe
     assert rep["masks"]["shuffled"]["episode_from"] == {"0": 1, "1": 0}
     assert "soft_iou ood" in rep["contrasts"]["shuffled"] and "afp_gt" not in rep["contrasts"]
+    # the predicted arm trains on the masker's store (never on the ground truth), scored against the ground truth
+    store = rep["masker"]["predict"]["store"]
+    assert rep["arms"]["predicted"]["segments"][-1]["masks"] == store and store.endswith("masks/predicted")
+    q = rep["masker"]["predict"]["quality_vs_ground_truth"]
+    cameras = len(rep["config"]["data"]["cameras"])  # scored per camera frame
+    assert q["frames"] == cameras * rep["collected"]["train"]["frames"] and 0 <= q["soft_iou"]["mean"] <= 1
     # one held-out episode per setting in --quick: intervals of zero width, and no verdict claims a difference
     assert rep["verdicts"] and all("no difference shown" in v for v in rep["verdicts"])
     assert rep["stages_total_seconds"] > 0 and rep["machine"]["cpus"] >= 1
     html = (out / "report.html").read_text()
     assert len(re.findall(r"src='data:image/png;base64,", html)) == 2 and "quick run" in html
-    assert "not produced" not in html
+    assert "not produced" not in html and "labelled episodes; on the fine-tuning set" in html
 
 
 def test_rerun_resumes_and_another_config_is_refused(quick_study):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -108,10 +110,10 @@ def test_sink_aware_loss_leaves_the_tokens_out_of_both_distributions():
 
 def test_study_config_checks_its_arms():
     cfg = study_config(quick=True)
-    assert [a.name for a in cfg.arms] == ["direct", "afp_gt", "shuffled"] and cfg.reference == "afp_gt"
+    assert [a.name for a in cfg.arms] == ["direct", "afp_gt", "shuffled", "predicted"] and cfg.reference == "afp_gt"
     full = study_config()
     names = {a.name for a in full.arms}
-    assert {"direct", "afp_gt", "weighted", "detached", "eroded", "dilated", "noisy", "shuffled", "object_weighted",
+    assert {"direct", "afp_gt", "predicted", "weighted", "detached", "eroded", "dilated", "noisy", "shuffled", "object_weighted",
             "sink_aware", "lam_1", "lam_30"} <= names
     with pytest.raises(ValueError, match="repeat"):
         StudyConfig.model_validate({"arms": [{"name": "a"}, {"name": "a"}], "reference": "a"})
@@ -157,3 +159,21 @@ def test_blank_attention_reads_a_real_policy_on_flat_frames(toy_dataset):
     assert att.shape == (8,) and torch.isfinite(att).all() and (att >= 0).all()  # two cameras, 2x2 tokens each at 64 px
     assert 0 < float(att.sum()) <= 1 + 1e-5
     assert sink_tokens(att, 1.0 + 1e-6) != [] or torch.allclose(att, att.mean().expand_as(att))
+
+
+def test_mask_quality_takes_episodes_as_the_interval_unit(tmp_path: Path) -> None:
+    """A long episode must not outweigh a short one, and the interval must not treat frames as independent."""
+    from afp.demo.pipeline import mask_quality
+
+    truth, pred = MaskStore(tmp_path / "gt", create=True), MaskStore(tmp_path / "pred", create=True)
+    ones = torch.ones(8, 4, 4)
+    truth.write_episode(0, {"cam": ones})  # 8 frames, predicted exactly: MAE 0
+    pred.write_episode(0, {"cam": ones})
+    truth.write_episode(1, {"cam": ones[:2]})  # 2 frames, predicted as zeros: MAE 1
+    pred.write_episode(1, {"cam": torch.zeros(2, 4, 4)})
+    truth.close()
+    pred.close()
+    q = mask_quality(tmp_path / "pred", tmp_path / "gt")
+    assert q["episodes"] == q["mae"]["n"] == 2 and q["frames"] == 10
+    assert q["mae"]["mean"] == pytest.approx(0.5)  # the mean of episode means, not 2/10 over frames
+    assert q["mae"]["lo"] < 0.5 < q["mae"]["hi"]

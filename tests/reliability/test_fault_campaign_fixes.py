@@ -43,7 +43,7 @@ def test_a_kill_inside_the_first_checkpoint_save_does_not_block_the_rerun(tmp_pa
 
 @pytest.mark.slow
 def test_a_kill_inside_the_masker_checkpoint_save_does_not_block_the_rerun(tmp_path: Path, toy_dataset: Path) -> None:
-    from afp.demo.pipeline import _masker_train_stage
+    from afp.demo.pipeline import masker_train_stage
 
     cfg = demo_config(True, {"data": {"size": 32}, "masker": {"max_steps": 1, "batch_size": 1, "text_encoder": "hashing"}})
     paths = DemoPaths(tmp_path / "demo")
@@ -52,7 +52,7 @@ def test_a_kill_inside_the_masker_checkpoint_save_does_not_block_the_rerun(tmp_p
     half = paths.masker_run / "checkpoints" / ".step_000001.k3x9q2ab"  # masker checkpoints' mkdtemp name
     half.mkdir(parents=True)
     (half / "model.safetensors").write_bytes(b"\0" * 10)
-    res = _masker_train_stage(cfg, paths)
+    res = masker_train_stage(cfg.masker, cfg.data.size, paths.masker_set, paths.masker_run)
     assert res["steps"] == 1 and Path(res["checkpoint"]).is_dir()
     assert not half.exists()
 
