@@ -94,6 +94,17 @@ class EvalPlan(_Strict):
     horizon: int | None = Field(None, ge=1, description="steps per rollout (None: the task's)")
     diag_frames: int = Field(96, ge=1, description="frames scored per setting by the diagnosis (spread over its episodes)")
     settings: list[str] = Field(default_factory=lambda: ["id", "ood"], description="settings the closed-loop rollouts run in")
+    policy_overrides: dict[str, Any] = Field(
+        default_factory=dict, description="inference-only fields of the saved policies for the rollouts "
+                                          "(n_action_steps, temporal_ensemble_coeff): how chunks are executed")
+
+    @model_serializer(mode="wrap")
+    def _drop_empty_overrides(self, handler: Any) -> dict[str, Any]:
+        # Left out of dumps while empty, so earlier demos' fingerprints (and their resumes) stay the same.
+        data = handler(self)
+        if not self.policy_overrides:
+            data.pop("policy_overrides", None)
+        return data
 
 
 class DemoConfig(_Strict):

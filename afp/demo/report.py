@@ -251,7 +251,8 @@ def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         {"item": "policy", "value": f"{c['policy']['adapter']} (ACT adapter), overrides {c['policy']['overrides'] or 'none'}"},
         {"item": "fine-tuning budget (both runs)", "value": f"{c['policy']['steps']} steps, batch {c['policy']['batch_size']}, lr {c['policy']['lr']}, " + (f"training seeds {c['policy']['seeds']} (each fine-tunes both policies)" if c["policy"].get("seeds") else f"seed {c['policy']['seed']}")},
         {"item": "AFP run", "value": f"lambda {c['policy']['lam']}, mode {c['policy']['mode']}"},
-        {"item": "rollouts", "value": f"{c['eval']['episodes']} per policy and setting, scene seeds {c['eval']['seed']}.. (identical for both policies), horizon {c['eval']['horizon'] or 'task default'}"},
+        {"item": "rollouts", "value": f"{c['eval']['episodes']} per policy and setting, scene seeds {c['eval']['seed']}.. (identical for both policies), horizon {c['eval']['horizon'] or 'task default'}"
+                                         + "".join(f", {k}={v}" for k, v in (c['eval'].get('policy_overrides') or {}).items())},
         {"item": "diagnosis", "value": f"{c['eval']['diag_frames']} seeded frames per setting over {c['data']['diag_episodes']} episodes; Soft-IoU, EMD (full and object-only masks), cue/distractor attention share, open-loop action error; 95% bootstrap intervals resampling episodes"},
         {"item": "machine", "value": ", ".join(f"{k} {v}" for k, v in result["machine"].items())},
     ]  # fmt: skip

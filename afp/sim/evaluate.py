@@ -59,8 +59,16 @@ class LoadedPolicy:
         return shapes.pop()
 
 
-def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu") -> LoadedPolicy:
-    """Load a policy saved by LeRobot (``save_pretrained``) with its own processors, ready for rollouts."""
+#: Config fields a rollout may change on a saved policy: how it executes its action chunks, not its weights
+#: (LeRobot's ACT reads both only when acting; ``lerobot-eval`` sets them the same way).
+INFERENCE_FIELDS = ("n_action_steps", "temporal_ensemble_coeff")
+
+
+def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu", overrides: dict[str, Any] | None = None) -> LoadedPolicy:
+    """Load a policy saved by LeRobot (``save_pretrained``) with its own processors, ready for rollouts.
+
+    ``overrides``: inference-only config fields (:data:`INFERENCE_FIELDS`), e.g. ``{"n_action_steps": 1}`` to
+    re-plan every step instead of executing whole chunks."""
     from afp.extras import require_package
 
     require_package("lerobot", "lerobot")
@@ -71,9 +79,11 @@ def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu") -> LoadedP
     path = Path(policy_dir)
     if not (path / "config.json").exists():
         raise EvalError(f"{path} is not a saved LeRobot policy (no config.json); pass the folder save_pretrained wrote")
+    overrides = check_inference_overrides(overrides)
     try:
         cfg = PreTrainedConfig.from_pretrained(str(path))
         cfg.device = device
+        _apply_inference_overrides(cfg, overrides, path)
         policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
     except Exception as e:  # noqa: BLE001 - LeRobot/draccus/safetensors raise many types for a damaged save
         brief = " ".join(str(e).split())[:300]
@@ -85,6 +95,29 @@ def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu") -> LoadedP
     except FileNotFoundError as e:
         raise EvalError(f"{path} has no saved pre/post-processors (policy_preprocessor.json): {e}") from e
     return LoadedPolicy(policy, pre, post, cfg, torch.device(device))
+
+
+def check_inference_overrides(overrides: dict[str, Any] | None) -> dict[str, Any]:
+    """``overrides`` as a dict, refused (before any worker starts) when it names a field a rollout may not change."""
+    overrides = dict(overrides or {})
+    bad = sorted(set(overrides) - set(INFERENCE_FIELDS))
+    if bad:
+        raise EvalError(f"a rollout can change only the inference fields {', '.join(INFERENCE_FIELDS)} of a saved policy, "
+                        f"not {', '.join(bad)}; fine-tune again to change the others")
+    return overrides
+
+
+def _apply_inference_overrides(cfg: Any, overrides: dict[str, Any], path: Path) -> None:
+    """Set ``overrides`` on a loaded config, with the checks LeRobot's ACT makes when a config is built."""
+    for key, value in overrides.items():
+        if not hasattr(cfg, key):
+            raise EvalError(f"the {cfg.type} policy in {path} has no {key!r} field; drop that rollout override")
+        setattr(cfg, key, value)
+    steps, chunk = getattr(cfg, "n_action_steps", None), getattr(cfg, "chunk_size", None)
+    if steps is not None and (int(steps) < 1 or (chunk is not None and int(steps) > int(chunk))):
+        raise EvalError(f"n_action_steps={steps} must be between 1 and the policy's chunk_size {chunk}")
+    if getattr(cfg, "temporal_ensemble_coeff", None) is not None and steps != 1:
+        raise EvalError("temporal_ensemble_coeff needs n_action_steps=1 (ensembling re-plans every step); set both")
 
 
 #: ``--adapter lerobot``: any checkpoint in LeRobot's format, whichever policy wrote it (the CLI's default).
@@ -113,7 +146,7 @@ def lerobot_adapters() -> list[str]:
     return out
 
 
-def loader_for_adapter(name: str) -> Callable[[str | Path], LoadedPolicy]:
+def loader_for_adapter(name: str) -> Callable[..., LoadedPolicy]:
     """How ``afp sim eval`` loads a checkpoint of adapter ``name``: read from its declared checkpoint format,
     never from a list of names, so a third-party adapter with LeRobot checkpoints is evaluated the same way."""
     from afp.plugins import AdapterUnavailableError, UnknownAdapterError
@@ -336,6 +369,7 @@ class _WorkerJob:
     out: str
     horizon: int | None
     strip_frames: int
+    overrides: tuple[tuple[str, Any], ...] = ()
 
 
 _WORKER_STATE: dict[str, Any] = {}
@@ -360,7 +394,7 @@ def _worker_rollout(job: _WorkerJob, i: int) -> tuple[RolloutResult, list[str], 
     """Run episode ``i`` in a worker process, loading the policy and the env on the worker's first episode."""
     if _WORKER_STATE.get("job") != job:
         _close_worker()
-        loaded = loader_for_adapter(job.adapter)(job.policy_dir, device=job.device)
+        loaded = loader_for_adapter(job.adapter)(job.policy_dir, device=job.device, overrides=dict(job.overrides))
         _WORKER_STATE["runner"] = _Rollouts(loaded, job.task_name, job.setting, job.episodes, job.seed, Path(job.out),
                                             job.horizon, job.strip_frames)
         _WORKER_STATE["job"] = job
@@ -432,8 +466,11 @@ def evaluate_policy(
     horizon: int | None = None,
     strip_frames: int = 8,
     on_rollout: Callable[[RolloutResult], None] | None = None,
+    overrides: dict[str, Any] | None = None,
 ) -> EvalReport:
     """Evaluate a saved policy; ``workers > 1`` runs the episodes in that many spawned processes.
+
+    ``overrides``: inference-only fields of the saved config (see :func:`load_policy_for_eval`).
 
     Each worker loads the policy and builds its own simulator and offscreen renderer, with one torch
     thread. Episode ``i`` always uses scene seed ``seed + i`` and per-episode RNG seeding, so the
@@ -447,15 +484,20 @@ def evaluate_policy(
     load = loader_for_adapter(adapter)
     label = str(policy_dir) if policy_label is None else policy_label
     if workers == 1:
-        return evaluate(load(policy_dir, device=device), task_name, setting, episodes, seed, out, policy_label=label,
+        return evaluate(load(policy_dir, device=device, overrides=overrides), task_name, setting, episodes, seed, out, policy_label=label,
                         adapter=adapter, horizon=horizon, strip_frames=strip_frames, on_rollout=on_rollout)
     check_setting(setting)
     get_task(task_name)
+    overrides = check_inference_overrides(overrides)
     if not (Path(policy_dir) / "config.json").exists():
         raise EvalError(f"{policy_dir} is not a saved LeRobot policy (no config.json); pass the folder save_pretrained wrote")
+    if overrides:  # checked here on the saved config too, so a bad value stops before any worker starts
+        from lerobot.configs.policies import PreTrainedConfig
+
+        _apply_inference_overrides(PreTrainedConfig.from_pretrained(str(policy_dir)), overrides, Path(policy_dir))
     Path(out).mkdir(parents=True, exist_ok=True)
     job = _WorkerJob(str(Path(policy_dir).resolve()), adapter, device, task_name, setting, episodes, seed,
-                     str(Path(out).resolve()), horizon, strip_frames)
+                     str(Path(out).resolve()), horizon, strip_frames, tuple(sorted((overrides or {}).items())))
     t0 = time.perf_counter()
     done = map_in_workers(_worker_rollout, [(job, i) for i in range(episodes)], workers,
                           on_result=(lambda k, res: on_rollout(res[0])) if on_rollout is not None else None)

@@ -86,6 +86,9 @@ def test_long_preset_and_seeds_leave_the_other_presets_alone():
     assert long.data == full.data and long.masker == full.masker and long.policy.lam == full.policy.lam
     assert full.policy.training_seeds() == [0] and full.policy.seeds is None
     assert "seeds" not in full.model_dump(mode="json")["policy"]  # unset: old configs keep their fingerprints
+    assert "policy_overrides" not in full.model_dump(mode="json")["eval"]  # likewise while empty
+    replan = demo_config(overrides={"eval": {"policy_overrides": {"n_action_steps": 1}}})
+    assert replan.eval.policy_overrides == {"n_action_steps": 1} and replan.fingerprint() != full.fingerprint()
     assert demo_config(quick=True, overrides={"policy": {"seeds": [0, 1]}}).fingerprint() != quick.fingerprint()
     assert demo_config(preset="quick") == quick
     with pytest.raises(UserError, match="contradict"):

@@ -95,3 +95,42 @@ def test_a_dying_worker_is_an_error_not_a_hang():
 def test_bad_worker_count_is_a_usage_error(tiny_act, tmp_path):
     r = CliRunner().invoke(app, ["eval", "--policy", str(tiny_act), "--task", "lift", "--workers", "0", "--out", str(tmp_path)])
     assert r.exit_code == 2 and "--workers must be >= 1" in r.output
+
+
+def test_rollout_overrides_change_how_chunks_are_executed(tiny_act):
+    """``n_action_steps=1`` re-plans every step: the saved policy (chunks of 4, 2 executed) then runs its
+    model once per action instead of once per 2 actions, with the same weights."""
+    from afp.sim.evaluate import load_policy_for_eval
+
+    batch = {f"observation.images.{c}": torch.rand(1, 3, SIZE, SIZE) for c in CAMS}
+    batch["observation.state"] = torch.zeros(1, 9)
+
+    def model_calls(overrides: dict) -> tuple[int, torch.Tensor]:
+        loaded = load_policy_for_eval(tiny_act, overrides=overrides)
+        calls = []
+        loaded.policy.model.register_forward_hook(lambda *a: calls.append(1))
+        loaded.policy.reset()
+        with torch.no_grad():
+            first = loaded.policy.select_action(dict(batch))
+            for _ in range(3):
+                loaded.policy.select_action(dict(batch))
+        return len(calls), first
+
+    saved, a = model_calls({})
+    replan, b = model_calls({"n_action_steps": 1})
+    assert (saved, replan) == (2, 4)
+    assert torch.equal(a, b)  # the same weights: the first action is the same
+
+
+@pytest.mark.parametrize("overrides, words", [
+    ({"chunk_size": 2}, "only the inference fields"),  # an architecture field: the weights would not fit
+    ({"n_action_steps": 5}, "between 1 and the policy's chunk_size 4"),
+    ({"temporal_ensemble_coeff": 0.01}, "needs n_action_steps=1"),
+])
+def test_bad_rollout_overrides_are_named(tiny_act, tmp_path, overrides, words):
+    from afp.sim.evaluate import evaluate_policy
+
+    for workers in (1, 2):  # refused in this process, before any worker would start
+        with pytest.raises(EvalError, match=words):
+            evaluate_policy(tiny_act, "lift", "ood", 2, 21, tmp_path / f"w{workers}", workers=workers, horizon=2,
+                            overrides=overrides)
