@@ -492,6 +492,7 @@ def evaluate_policy(
     if not (Path(policy_dir) / "config.json").exists():
         raise EvalError(f"{policy_dir} is not a saved LeRobot policy (no config.json); pass the folder save_pretrained wrote")
     if overrides:  # checked here on the saved config too, so a bad value stops before any worker starts
+        import lerobot.policies.factory  # noqa: F401 - registers the policy types a saved config names
         from lerobot.configs.policies import PreTrainedConfig
 
         _apply_inference_overrides(PreTrainedConfig.from_pretrained(str(policy_dir)), overrides, Path(policy_dir))

@@ -134,3 +134,19 @@ def test_bad_rollout_overrides_are_named(tiny_act, tmp_path, overrides, words):
         with pytest.raises(EvalError, match=words):
             evaluate_policy(tiny_act, "lift", "ood", 2, 21, tmp_path / f"w{workers}", workers=workers, horizon=2,
                             overrides=overrides)
+
+
+def test_overrides_are_checked_in_a_fresh_process(tiny_act, tmp_path):
+    """Before the workers start, the saved config is read in a process that has not imported LeRobot's
+    policies yet (the real `afp demo` run failed there: "Policy type 'act' is not registered")."""
+    import subprocess
+    import sys
+
+    code = ("from afp.sim.evaluate import EvalError, evaluate_policy\n"
+            "try:\n"
+            f"    evaluate_policy({str(tiny_act)!r}, 'lift', 'ood', 2, 21, {str(tmp_path / 'w')!r}, workers=2, horizon=2,\n"
+            "                    overrides={'n_action_steps': 5})\n"
+            "except EvalError as e:\n"
+            "    print('refused:', e)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=os.environ.copy())
+    assert "refused: n_action_steps=5 must be between 1" in r.stdout, r.stderr[-2000:]
