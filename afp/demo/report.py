@@ -292,13 +292,14 @@ def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
         result["figures"].update(_run_figures(result, fig))
         _fill_run(result)
         return write_report(paths.out, result, render_html)
-    from afp.demo.seeds import across_seeds, seed_verdicts
+    from afp.demo.seeds import across_seeds, seed_verdicts, seeds_figure
 
     for k, run in result["per_seed"].items():
         run["figures"] = _run_figures(run, paths.for_seed(int(k)).run_figures)
         _fill_run(run)
     result["seeds"] = across_seeds(result["per_seed"], list(dict.fromkeys(result["config"]["eval"]["settings"])))
     result["seeds"]["verdicts"] = result["verdicts"] = seed_verdicts(result["seeds"])
+    result["figures"]["seeds"] = str(seeds_figure(result["seeds"], fig / "seeds.png"))
     return write_report(paths.out, result, render_html)
 
 
@@ -372,6 +373,8 @@ def _seeds_parts(result: dict[str, Any]) -> list[str]:
                  "seed. Verdicts claim a difference only where the two policies' intervals do not overlap and rest on at "
                  f"least {MIN_UNITS} seeds.</p>")
     parts.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in result["verdicts"]) + "</ul>")
+    if result.get("figures", {}).get("seeds"):
+        parts.append(_img(result["figures"]["seeds"], "measures across training seeds"))
     if sec["success_pooled"]:
         parts.append("<h3>Success pooled over seeds, paired</h3>" + _table(pooled_rows(sec)))
         parts.append("<p class='note'>AFP minus direct success on every (training seed, scene seed) pair both were rolled out "

@@ -188,3 +188,58 @@ def seed_verdicts(section: dict[str, Any]) -> list[str]:
     if pooled and all(c[p]["successes"] == 0 for c in pooled for p in POLICIES):
         out.append("Neither policy solved any rollout with any seed: the success comparison says nothing about AFP.")
     return out
+
+
+#: Panels of the across-seed figure (the headline's measures; success rows are added per rollout setting).
+FIGURE_MEASURES = ("Soft-IoU ID", "Soft-IoU OOD", "object Soft-IoU OOD", "action error ID", "action error OOD",
+                   "action error gap OOD-ID", "cue share ID", "cue share OOD")
+
+
+def seeds_figure(section: dict[str, Any], png: Any) -> Any:
+    """One panel per main measure: each seed's direct and AFP values joined by a line (paired on the seed),
+    and each policy's mean with its t-interval over seeds, so a reader sees the spread the table summarises."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = section["measures"]
+    labels = [m for m in FIGURE_MEASURES if m in table] + [m for m in table if m.startswith("success ")]
+    if not labels:
+        return None
+    cols = min(5, len(labels))
+    rows = math.ceil(len(labels) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.6 * rows), squeeze=False)
+    colors = {"direct": "#4c72b0", "afp": "#d0471b"}
+    for ax, label in zip(axes.flat, labels):
+        m = table[label]
+        seeds = list(m["direct"]["per_seed"])
+        for k in seeds:
+            ys = [m[p]["per_seed"].get(k) for p in POLICIES]
+            if None not in ys:
+                ax.plot([0, 1], ys, color="#999999", lw=0.8, zorder=1)
+        for x, p in enumerate(POLICIES):
+            vals = [v for v in m[p]["per_seed"].values() if v is not None]
+            ax.scatter([x] * len(vals), vals, color=colors[p], s=14, zorder=2)
+            d = m[p]
+            if math.isfinite(d["mean"]):
+                lo, hi = (d["lo"], d["hi"]) if math.isfinite(d["lo"]) else (d["mean"], d["mean"])
+                ax.errorbar([x + 0.12], [d["mean"]], yerr=[[d["mean"] - lo], [hi - d["mean"]]], fmt="s",
+                            color=colors[p], ms=4, capsize=3, zorder=3)
+        ax.set_xticks([0, 1])
+        ax.set_xticklabels(["direct", "AFP"], fontsize=8)
+        ax.set_xlim(-0.4, 1.5)
+        ax.set_title(label, fontsize=9)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(labels):]:
+        ax.axis("off")
+    fig.suptitle(f"{section['n']} training seeds: dots per seed (lines pair a seed's runs), squares mean "
+                 "with 95% t-interval over seeds", fontsize=9)
+    fig.tight_layout()
+    from pathlib import Path
+
+    out = Path(png)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

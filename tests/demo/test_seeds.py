@@ -11,7 +11,7 @@ import pytest
 
 from afp.demo.config import demo_config
 from afp.demo.pipeline import DemoPaths, stage_names
-from afp.demo.seeds import across_seeds, seed_rows, seed_verdicts, t_interval
+from afp.demo.seeds import across_seeds, seed_rows, seed_verdicts, seeds_figure, t_interval
 from afp.errors import UserError
 
 
@@ -63,6 +63,18 @@ def test_across_seed_section_holds_per_seed_values_means_and_pooled_success():
     rows = seed_rows(sec)
     assert rows[0] == {"measure": "Soft-IoU ID", "policy": "direct", "seed 0": "0.200", "seed 1": "0.250",
                        "seed 2": "0.150", "mean [95% t over seeds]": "0.200 [0.076, 0.324]"}
+
+
+def test_seeds_figure_draws_a_panel_per_measure(tmp_path: Path):
+    import numpy as np
+    from PIL import Image
+
+    per_seed = {"0": _run(0.2, 0.5, {"direct": [False, False], "afp": [True, False]}),
+                "1": _run(0.25, 0.55, {"direct": [False, True], "afp": [True, True]})}
+    per_seed["1"]["diagnose"]["results"]["afp"]["id"].pop("soft_iou")  # a measure one seed could not score
+    png = seeds_figure(across_seeds(per_seed, ["id"]), tmp_path / "figs" / "seeds.png")
+    img = np.asarray(Image.open(png).convert("L"))
+    assert img.shape[1] > img.shape[0] > 200 and img.std() > 10  # drawn, not blank
 
 
 def test_seed_verdicts_claim_only_what_the_intervals_separate():
