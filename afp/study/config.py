@@ -62,6 +62,10 @@ class StudyEval(_Strict):
     horizon: int | None = Field(None, ge=1)
     settings: list[str] = Field(default_factory=lambda: ["id", "ood"], description="rollout settings")
     sink_threshold: float = Field(2.0, gt=1, description="a sink gets more than this many times the uniform share on blank frames")
+    curve_arms: list[str] = Field(default_factory=lambda: ["direct", "afp_gt"],
+                                  description="arms whose saved policies are also rolled out at every earlier checkpoint")
+    curve_episodes: int = Field(10, ge=0, description="rollouts per setting at each earlier checkpoint of a curve arm "
+                                                      "(scene seeds eval.seed..; 0: success against step is not measured)")
 
 
 def default_arms() -> list[ArmSpec]:
@@ -102,6 +106,9 @@ class StudyConfig(_Strict):
             raise ValueError("a sink_aware arm needs the 'direct' arm (its sinks are estimated from the direct policy)")
         if self.policy.seeds is not None:
             raise ValueError("policy.seeds is an afp demo option; afp study trains every arm with one seed (policy.seed)")
+        unknown = [a for a in self.eval.curve_arms if a not in names]
+        if unknown and self.eval.curve_episodes > 0:
+            raise ValueError(f"eval.curve_arms names arms that are not in the study: {unknown}; arms: {names}")
         return self
 
     def fingerprint(self) -> str:
@@ -121,7 +128,7 @@ QUICK: dict[str, Any] = {
     "policy": {"steps": 6, "batch_size": 2, "log_every": 3,
                "overrides": {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1,
                              "n_decoder_layers": 1, "chunk_size": 4, "n_action_steps": 4}},
-    "eval": {"diag_frames": 4, "eval_every": 3, "episodes": 0},
+    "eval": {"diag_frames": 4, "eval_every": 3, "episodes": 0, "curve_arms": ["afp_gt"], "curve_episodes": 1, "horizon": 8},
     "arms": [{"name": "direct", "mode": "off"}, {"name": "afp_gt"}, {"name": "shuffled", "masks": "shuffled"},
              {"name": "predicted", "masks": "predicted"}],
 }

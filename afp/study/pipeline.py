@@ -97,15 +97,38 @@ def _evaluate(cfg: StudyConfig, paths: StudyPaths, arm: ArmSpec, step: int, poli
     return {"step": step, "results": rep["results"][arm.name], "gaps": rep["gaps"].get(arm.name, {})}
 
 
-def _rollout(cfg: StudyConfig, paths: StudyPaths, arm: ArmSpec, setting: str, policy: str) -> dict[str, Any]:
+def _rollout(cfg: StudyConfig, paths: StudyPaths, arm: ArmSpec, setting: str, policy: str,
+             step: int | None = None) -> dict[str, Any]:
+    """Roll out ``policy``: the final one (``step`` None, ``eval.episodes``) or an earlier checkpoint of a curve
+    arm (``eval.curve_episodes``); both start at scene seed ``eval.seed``, so the curve's points share scenes."""
     from afp.sim.evaluate import evaluate_policy
 
-    out = paths.arm(arm.name) / f"eval_{setting}"
-    rep = evaluate_policy(policy, cfg.data.task, setting, cfg.eval.episodes, cfg.eval.seed, out, policy_label=arm.name,
+    out = paths.arm(arm.name) / (f"eval_{setting}" if step is None else f"curve_step_{step:07d}_{setting}")
+    episodes = cfg.eval.episodes if step is None else cfg.eval.curve_episodes
+    rep = evaluate_policy(policy, cfg.data.task, setting, episodes, cfg.eval.seed, out, policy_label=arm.name,
                           adapter=cfg.policy.adapter, device="cpu", workers=cfg.data.workers, horizon=cfg.eval.horizon)
     d = asdict(rep)
     d["out"] = str(out)
     return d
+
+
+def success_curve(curves: dict[str, list[dict[str, Any]]], final: dict[str, dict[str, Any]], last_step: int,
+                  episodes: int) -> dict[str, list[dict[str, Any]]]:
+    """Per setting, success against step: the earlier checkpoints' rollouts, then the final policy's first
+    ``episodes`` rollouts (the same scene seeds), each with its Wilson interval."""
+    from afp.diagnose.stats import wilson_interval
+
+    out: dict[str, list[dict[str, Any]]] = {}
+    for s, points in curves.items():
+        rows = [{"step": p["step"], "successes": p["successes"], "episodes": p["episodes"]} for p in points]
+        if s in final:
+            oks = [bool(r["success"]) for r in sorted(final[s]["rollouts"], key=lambda r: r["episode"])[:episodes]]
+            rows.append({"step": last_step, "successes": sum(oks), "episodes": len(oks)})
+        for r in rows:
+            r["success_rate"] = r["successes"] / r["episodes"]
+            r["wilson95"] = list(wilson_interval(r["successes"], r["episodes"]))
+        out[s] = rows
+    return out
 
 
 def _sinks(cfg: StudyConfig, paths: StudyPaths, direct_policy: str) -> dict[str, Any]:
@@ -146,7 +169,9 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
     sink_arms = any(a.sink_aware for a in arms)
     pastes = sorted({a.paste for a in arms if a.paste > 0})
     rollouts = cfg.eval.settings if cfg.eval.episodes > 0 else []
-    total = 1 + len(settings) + 3 * predicted + len(kinds) + len(pastes) + int(sink_arms) + len(arms) * (2 * len(ks) + len(rollouts))
+    curve = {a.name for a in arms if a.name in cfg.eval.curve_arms} if cfg.eval.curve_episodes > 0 else set()
+    total = (1 + len(settings) + 3 * predicted + len(kinds) + len(pastes) + int(sink_arms)
+             + len(arms) * (2 * len(ks) + len(rollouts)) + len(curve) * (len(ks) - 1) * len(cfg.eval.settings))
     runner = StageRunner(out, cfg.fingerprint(), total, log=log)
     t0 = time.perf_counter()
     d = cfg.data
@@ -184,15 +209,23 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
             sinks = runner.run("sinks", "estimate attention sinks of the direct policy on blank frames",
                                lambda direct=direct: _sinks(cfg, paths, direct))
         segs, evals = [], []
+        curves: dict[str, list[dict[str, Any]]] = {}
         for k in ks:
             seg = runner.run(f"train_{arm.name}_{k}", f"arm {arm.name}: fine-tune to step {k}",
                              lambda arm=arm, k=k: _train_segment(cfg, paths, arm, k, sinks.get("tokens", [])))
             segs.append(seg)
             evals.append(runner.run(f"evaluate_{arm.name}_{k}", f"arm {arm.name}: open-loop diagnosis at step {k}",
                                     lambda arm=arm, k=k, pol=seg["policy"]: _evaluate(cfg, paths, arm, k, pol)))
+            if arm.name in curve and k != ks[-1]:  # the final step's rollouts are the arm's own, below
+                for s in cfg.eval.settings:
+                    curves.setdefault(s, []).append(runner.run(
+                        f"curve_{arm.name}_{s}_{k}", f"arm {arm.name}: {cfg.eval.curve_episodes} rollouts in {s} at step {k}",
+                        lambda arm=arm, s=s, k=k, pol=seg["policy"]: {"step": k, **_rollout(cfg, paths, arm, s, pol, k)}))
         rolls = {s: runner.run(f"rollout_{arm.name}_{s}", f"arm {arm.name}: {cfg.eval.episodes} rollouts in {s}",
                                lambda arm=arm, s=s, pol=segs[-1]["policy"]: _rollout(cfg, paths, arm, s, pol)) for s in rollouts}
         results[arm.name] = {"spec": arm.model_dump(mode="json"), "segments": segs, "evaluations": evals, "eval": rolls}
+        if arm.name in curve:
+            results[arm.name]["success_curve"] = success_curve(curves, rolls, ks[-1], cfg.eval.curve_episodes)
     result = {
         "config": cfg.model_dump(mode="json"), "fingerprint": cfg.fingerprint(), "machine": machine_facts(),
         "seeds": {"train_data": d.train_seed, "heldout": d.diag_seed, "policy": cfg.policy.seed, "rollouts": cfg.eval.seed,

@@ -92,7 +92,8 @@ def verdicts(result: dict[str, Any]) -> list[str]:
 
 
 def convergence_figure(result: dict[str, Any], png: Path) -> Path | None:
-    """Per arm: open-loop action error at each evaluated step (ID, OOD) and the training action loss."""
+    """Per arm: open-loop action error at each evaluated step (ID, OOD), the training action loss, and for the
+    curve arms closed-loop success against step (Wilson intervals)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,7 +101,8 @@ def convergence_figure(result: dict[str, Any], png: Path) -> Path | None:
 
     from afp.curves import read_jsonl
 
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    curved = {n: a["success_curve"] for n, a in result["arms"].items() if a.get("success_curve")}
+    fig, axes = plt.subplots(1, 4 if curved else 3, figsize=(17 if curved else 13, 3.4))
     for name, arm in result["arms"].items():
         for ax, s in zip(axes[:2], ("id", "ood")):
             pts = [(e["step"], e["results"][s]["action_error"]) for e in arm["evaluations"]
@@ -113,8 +115,18 @@ def convergence_figure(result: dict[str, Any], png: Path) -> Path | None:
         if log.exists():
             rows_ = [r for r in read_jsonl(log) if "action_loss" in r]
             axes[2].plot([r["step"] for r in rows_], [r["action_loss"] for r in rows_], label=name)
+    for name, by_setting in curved.items():
+        for s, pts in by_setting.items():
+            xs = [p["step"] for p in pts]
+            line = axes[3].plot(xs, [p["success_rate"] for p in pts], marker="o", ls="-" if s == "id" else "--",
+                                label=f"{name} {s}")[0]
+            axes[3].fill_between(xs, [p["wilson95"][0] for p in pts], [p["wilson95"][1] for p in pts], alpha=0.12,
+                                 color=line.get_color())
+    if curved:
+        axes[3].set_ylim(-0.02, 1.02)
+        axes[3].legend(fontsize=7)
     for ax, title in zip(axes, ("open-loop action error, ID held-out", "open-loop action error, OOD held-out",
-                                "training action loss")):
+                                "training action loss", "closed-loop success (Wilson 95%)")):
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("fine-tuning step", fontsize=8)
     axes[0].legend(fontsize=7)
@@ -179,6 +191,14 @@ def render_html(result: dict[str, Any]) -> str:
              f"<code>{html.escape(c['reference'])}</code>; success: Wilson.</p>")
     p.append("<ul class='verdict'>" + "".join(f"<li>{html.escape(v)}</li>" for v in result["verdicts"]) + "</ul>")
     p.append("<h2>Convergence</h2>" + _img(result["figures"]["convergence"], "convergence"))
+    curve_rows = [{"arm": n, "setting": st, **{f"step {q['step']}": f"{q['successes']}/{q['episodes']} [{q['wilson95'][0]:.2f}, {q['wilson95'][1]:.2f}]"
+                                                for q in pts}}
+                  for n, a in result["arms"].items() for st, pts in (a.get("success_curve") or {}).items()]
+    if curve_rows:
+        p.append("<h3>Closed-loop success against step</h3>" + _table(curve_rows))
+        p.append(f"<p class='note'>Successes/rollouts [Wilson 95%] of the policy saved at each step, on the same scene seeds "
+                 f"from {c['eval']['seed']} at every step ({c['eval']['curve_episodes']} per setting; the last step's are the "
+                 "first of the final policy's rollouts).</p>")
     p.append("<h2>Final measures per arm</h2>" + _img(result["figures"]["arms"], "arms"))
     s = result["seeds"]
     setup = [{"item": "task, images", "value": f"{c['data']['task']}, {c['data']['size']} px, {', '.join(c['data']['cameras'])}"},

@@ -29,6 +29,9 @@ def test_quick_study_runs_every_arm_and_checkpoint(quick_study):
         for k in (3, 6):
             assert f"train_{arm}_{k}" in stages and f"evaluate_{arm}_{k}" in stages
     assert stages.index("train_direct_6") < stages.index("train_afp_gt_3")  # direct first
+    # success against step: the curve arm's earlier checkpoint is rolled out, right after its diagnosis
+    i = stages.index("evaluate_afp_gt_3")
+    assert stages[i + 1:i + 3] == ["curve_afp_gt_id_3", "curve_afp_gt_ood_3"] and "curve_direct_id_3" not in stages
     for word in ("afp_gt", "shuffled", "OOD open-loop action error", "report.html"):
         assert word in output
 
@@ -41,6 +44,10 @@ def test_quick_study_report_has_table_convergence_and_seeds(quick_study):
     direct, afp = rep["arms"]["direct"], rep["arms"]["afp_gt"]
     assert direct["segments"][-1]["afp"]["mode"] == "off" and afp["segments"][-1]["afp"]["mode"] == "pcgrad"
     assert [e["step"] for e in afp["evaluations"]] == [3, 6]
+    curve = afp["success_curve"]
+    assert set(curve) == {"id", "ood"} and [q["step"] for q in curve["id"]] == [3]  # no final rollouts in --quick
+    assert curve["id"][0]["episodes"] == 1 and 0 <= curve["id"][0]["wilson95"][0] <= curve["id"][0]["wilson95"][1] <= 1
+    assert "success_curve" not in direct
     for e in afp["evaluations"]:
         for s in ("id", "ood"):
             ae = e["results"][s]["action_error"]
@@ -60,6 +67,7 @@ def test_quick_study_report_has_table_convergence_and_seeds(quick_study):
     assert rep["stages_total_seconds"] > 0 and rep["machine"]["cpus"] >= 1
     html = (out / "report.html").read_text()
     assert len(re.findall(r"src='data:image/png;base64,", html)) == 2 and "quick run" in html
+    assert "Closed-loop success against step" in html
     assert "not produced" not in html and "labelled episodes; on the fine-tuning set" in html
 
 

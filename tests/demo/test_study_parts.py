@@ -115,6 +115,9 @@ def test_study_config_checks_its_arms():
     names = {a.name for a in full.arms}
     assert {"direct", "afp_gt", "predicted", "weighted", "detached", "eroded", "dilated", "noisy", "shuffled", "object_weighted",
             "sink_aware", "lam_1", "lam_30"} <= names
+    assert full.eval.curve_arms == ["direct", "afp_gt"] and full.eval.curve_episodes == 10
+    with pytest.raises(ValueError, match="curve_arms names arms that are not in the study"):
+        study_config(quick=True, overrides={"eval": {"curve_arms": ["nope"]}})
     with pytest.raises(ValueError, match="repeat"):
         StudyConfig.model_validate({"arms": [{"name": "a"}, {"name": "a"}], "reference": "a"})
     with pytest.raises(ValueError, match="direct"):
@@ -177,3 +180,13 @@ def test_mask_quality_takes_episodes_as_the_interval_unit(tmp_path: Path) -> Non
     assert q["episodes"] == q["mae"]["n"] == 2 and q["frames"] == 10
     assert q["mae"]["mean"] == pytest.approx(0.5)  # the mean of episode means, not 2/10 over frames
     assert q["mae"]["lo"] < 0.5 < q["mae"]["hi"]
+
+
+def test_success_curve_ends_with_the_final_policys_first_rollouts():
+    from afp.study.pipeline import success_curve
+
+    early = {"id": [{"step": 200, "successes": 1, "episodes": 4}, {"step": 400, "successes": 3, "episodes": 4}]}
+    final = {"id": {"rollouts": [{"episode": i, "success": ok} for i, ok in enumerate([True, True, False, True, True, True])]}}
+    rows = success_curve(early, final, 600, episodes=4)["id"]
+    assert [(r["step"], r["successes"], r["episodes"]) for r in rows] == [(200, 1, 4), (400, 3, 4), (600, 3, 4)]
+    assert rows[-1]["success_rate"] == 0.75 and rows[0]["wilson95"][0] < 0.25 < rows[0]["wilson95"][1]
