@@ -44,6 +44,7 @@ def study_cmd(
         data["arms"] = [known[a].model_dump(mode="json") for a in want]
         if cfg.reference not in want:
             data["reference"] = want[0]
+        data["eval"]["curve_arms"] = [a for a in cfg.eval.curve_arms if a in want]  # the kept ones' curves
         cfg = type(cfg).model_validate(data)
     out = out or Path("runs") / ("study_quick" if quick else "study")
 

@@ -78,6 +78,9 @@ def test_rerun_resumes_and_another_config_is_refused(quick_study):
     assert "done earlier" in r.output and " ...\n" not in r.output
     r = CliRunner().invoke(app, ["study", "--quick", "--out", str(out), "--set", "policy.lam=3"])
     assert r.exit_code == 2 and "--fresh" in r.output
+    # --arms without the curve arm (afp_gt) is another study, not a config error about eval.curve_arms
+    r = CliRunner().invoke(app, ["study", "--quick", "--out", str(out), "--arms", "direct,shuffled"])
+    assert r.exit_code == 2 and "another configuration" in r.output and "curve_arms" not in r.output
 
 
 def test_bad_study_options_are_named(tmp_path):
