@@ -48,10 +48,10 @@ class StageRunner:
             except (json.JSONDecodeError, UnicodeDecodeError) as e:
                 raise DemoStateError(f"{self.path} is corrupt ({e}); delete it or pass --fresh") from e
             if not isinstance(saved, dict) or not isinstance(saved.get("stages"), dict):
-                raise DemoStateError(f"{self.path} is not a demo stage record; delete it or pass --fresh")
+                raise DemoStateError(f"{self.path} is not a stage record; delete it or pass --fresh")
             if saved.get("fingerprint") != fingerprint:
                 raise DemoStateError(
-                    f"{out} holds a demo run with another configuration; pass --fresh to start over there, "
+                    f"{out} holds a run with another configuration; pass --fresh to start over there, "
                     "or choose another --out"
                 )
             self.state = saved
