@@ -5,7 +5,7 @@ with ``--set key=value``, so a reader can rerun exactly what produced a report, 
 The full preset is sized for about 15 minutes on 2 CPU cores; ``quick`` only checks that the pipeline
 runs end to end (a few episodes, a few optimiser steps), it says nothing about AFP. ``long`` is the full
 preset with three training seeds and 30 rollouts per cell, at the full preset's 700 steps: 1500 steps
-would not fit its 2 h on 2 cores, and more steps did not raise success in any run so far (docs/demo.md).
+would not fit its 2 h on 2 cores (estimated from the full preset's stage times), and more steps did not raise success in any run so far (docs/demo.md).
 With several seeds the report adds an across-seed table (:mod:`afp.demo.seeds`).
 """
 
@@ -97,6 +97,17 @@ class EvalPlan(_Strict):
     policy_overrides: dict[str, Any] = Field(
         default_factory=dict, description="inference-only fields of the saved policies for the rollouts "
                                           "(n_action_steps, temporal_ensemble_coeff): how chunks are executed")
+
+    @field_validator("policy_overrides")
+    @classmethod
+    def _check_overrides(cls, v: dict[str, Any]) -> dict[str, Any]:
+        # Checked when the config is read, not hours later when the first rollout stage starts.
+        from afp.sim.evaluate import EvalError, check_inference_overrides
+
+        try:
+            return check_inference_overrides(v)
+        except EvalError as e:
+            raise ValueError(f"eval.policy_overrides: {e}") from e
 
     @model_serializer(mode="wrap")
     def _drop_empty_overrides(self, handler: Any) -> dict[str, Any]:

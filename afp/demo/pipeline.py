@@ -195,10 +195,12 @@ def _eval_stage(cfg: DemoConfig, paths: DemoPaths, which: str, setting: str, pol
 
     out = paths.evals[(which, setting)]
     # data.workers simulation processes roll out too; the per-episode results do not depend on it.
+    def show(r: Any) -> None:
+        print(f"  {which} {setting} episode {r.episode} (seed {r.seed}): {'success' if r.success else 'fail'} in {r.steps} steps")
+
     rep = evaluate_policy(policy_dir, cfg.data.task, setting, cfg.eval.episodes, cfg.eval.seed, out, policy_label=which,
                           adapter=cfg.policy.adapter, device="cpu", workers=cfg.data.workers, horizon=cfg.eval.horizon,
-                          overrides=cfg.eval.policy_overrides, on_rollout=lambda r: print(f"  {which} {setting} episode {r.episode} (seed {r.seed}): "
-                                                     f"{'success' if r.success else 'fail'} in {r.steps} steps"))
+                          overrides=cfg.eval.policy_overrides, on_rollout=show)
     d = asdict(rep)
     d["out"] = str(out)
     return d

@@ -299,7 +299,9 @@ def build_report(result: dict[str, Any], paths: Any) -> dict[str, Any]:
         _fill_run(run)
     result["seeds"] = across_seeds(result["per_seed"], list(dict.fromkeys(result["config"]["eval"]["settings"])))
     result["seeds"]["verdicts"] = result["verdicts"] = seed_verdicts(result["seeds"])
-    result["figures"]["seeds"] = str(seeds_figure(result["seeds"], fig / "seeds.png"))
+    seeds_png = seeds_figure(result["seeds"], fig / "seeds.png")
+    if seeds_png is not None:
+        result["figures"]["seeds"] = str(seeds_png)
     return write_report(paths.out, result, render_html)
 
 

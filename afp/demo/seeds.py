@@ -15,6 +15,7 @@ across-seed row of the success rate is the one that accounts for seed-to-seed sp
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -195,7 +196,7 @@ FIGURE_MEASURES = ("Soft-IoU ID", "Soft-IoU OOD", "object Soft-IoU OOD", "action
                    "action error gap OOD-ID", "cue share ID", "cue share OOD")
 
 
-def seeds_figure(section: dict[str, Any], png: Any) -> Any:
+def seeds_figure(section: dict[str, Any], png: Path) -> Path | None:
     """One panel per main measure: each seed's direct and AFP values joined by a line (paired on the seed),
     and each policy's mean with its t-interval over seeds, so a reader sees the spread the table summarises."""
     import matplotlib
@@ -236,8 +237,6 @@ def seeds_figure(section: dict[str, Any], png: Any) -> Any:
     fig.suptitle(f"{section['n']} training seeds: dots per seed (lines pair a seed's runs), squares mean "
                  "with 95% t-interval over seeds", fontsize=9)
     fig.tight_layout()
-    from pathlib import Path
-
     out = Path(png)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)

@@ -46,6 +46,7 @@ class LoadedPolicy:
     postprocessor: Any
     config: Any
     device: Any
+    overrides: dict[str, Any] = field(default_factory=dict)  # the inference fields changed at load
 
     @property
     def cameras(self) -> list[str]:
@@ -94,7 +95,7 @@ def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu", overrides:
         pre, post = make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}})
     except FileNotFoundError as e:
         raise EvalError(f"{path} has no saved pre/post-processors (policy_preprocessor.json): {e}") from e
-    return LoadedPolicy(policy, pre, post, cfg, torch.device(device))
+    return LoadedPolicy(policy, pre, post, cfg, torch.device(device), overrides)
 
 
 def check_inference_overrides(overrides: dict[str, Any] | None) -> dict[str, Any]:
@@ -104,7 +105,28 @@ def check_inference_overrides(overrides: dict[str, Any] | None) -> dict[str, Any
     if bad:
         raise EvalError(f"a rollout can change only the inference fields {', '.join(INFERENCE_FIELDS)} of a saved policy, "
                         f"not {', '.join(bad)}; fine-tune again to change the others")
+    steps = overrides.get("n_action_steps")
+    if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
+        raise EvalError(f"n_action_steps must be a whole number >= 1, got {steps!r}")
+    if overrides.get("temporal_ensemble_coeff") is not None and steps != 1:
+        raise EvalError("temporal_ensemble_coeff needs n_action_steps=1 (ensembling re-plans every step); set both")
     return overrides
+
+
+def _saved_config(path: Path) -> Any:
+    """The saved policy's config alone (no weights), with the errors :func:`load_policy_for_eval` gives."""
+    from afp.extras import require_package
+
+    require_package("lerobot", "lerobot")
+    import lerobot.policies.factory  # noqa: F401 - registers the policy types a saved config names
+    from lerobot.configs.policies import PreTrainedConfig
+
+    try:
+        return PreTrainedConfig.from_pretrained(str(path))
+    except Exception as e:  # noqa: BLE001 - draccus/json raise many types for a damaged config
+        brief = " ".join(str(e).split())[:300]
+        raise EvalError(f"could not read the policy config in {path} ({type(e).__name__}: {brief}); "
+                        "save the policy again") from e
 
 
 def _apply_inference_overrides(cfg: Any, overrides: dict[str, Any], path: Path) -> None:
@@ -116,7 +138,7 @@ def _apply_inference_overrides(cfg: Any, overrides: dict[str, Any], path: Path) 
     steps, chunk = getattr(cfg, "n_action_steps", None), getattr(cfg, "chunk_size", None)
     if steps is not None and (int(steps) < 1 or (chunk is not None and int(steps) > int(chunk))):
         raise EvalError(f"n_action_steps={steps} must be between 1 and the policy's chunk_size {chunk}")
-    if getattr(cfg, "temporal_ensemble_coeff", None) is not None and steps != 1:
+    if getattr(cfg, "temporal_ensemble_coeff", None) is not None and steps != 1:  # the saved config's own value
         raise EvalError("temporal_ensemble_coeff needs n_action_steps=1 (ensembling re-plans every step); set both")
 
 
@@ -195,6 +217,7 @@ class EvalReport:
     seconds: float
     rollouts: list[RolloutResult] = field(default_factory=list)
     workers: int = 1
+    overrides: dict[str, Any] = field(default_factory=dict)  # inference fields changed on the saved policy
 
 
 def _strip_png(frames: list[np.ndarray], path: Path, success: bool) -> None:
@@ -311,7 +334,7 @@ class _Rollouts:
 
 def _report(loaded_cameras: list[str], size: tuple[int, int], task_name: str, setting: str, seed: int,
             results: list[RolloutResult], out: Path, policy_label: str, adapter: str, seconds: float,
-            workers: int) -> EvalReport:
+            workers: int, overrides: dict[str, Any]) -> EvalReport:
     results = sorted(results, key=lambda r: r.episode)
     k = sum(r.success for r in results)
     lo, hi = wilson_interval(k, len(results))
@@ -319,6 +342,7 @@ def _report(loaded_cameras: list[str], size: tuple[int, int], task_name: str, se
         task=get_task(task_name).name, setting=check_setting(setting), policy=policy_label, adapter=adapter,
         episodes=len(results), successes=k, success_rate=k / len(results), wilson95=(lo, hi), seed=seed,
         cameras=loaded_cameras, image_size=list(size), seconds=seconds, rollouts=results, workers=workers,
+        overrides=dict(overrides),
     )  # fmt: skip
     (Path(out) / "results.json").write_text(json.dumps(asdict(report), indent=2))
     return report
@@ -351,7 +375,7 @@ def evaluate(
     finally:
         runner.close()
     return _report(runner.cameras, (runner.h, runner.w), task_name, setting, seed, results, Path(out), policy_label,
-                   adapter, time.perf_counter() - t0, 1)
+                   adapter, time.perf_counter() - t0, 1, loaded.overrides)
 
 
 # -- parallel rollouts -----------------------------------------------------------------------------------
@@ -492,10 +516,7 @@ def evaluate_policy(
     if not (Path(policy_dir) / "config.json").exists():
         raise EvalError(f"{policy_dir} is not a saved LeRobot policy (no config.json); pass the folder save_pretrained wrote")
     if overrides:  # checked here on the saved config too, so a bad value stops before any worker starts
-        import lerobot.policies.factory  # noqa: F401 - registers the policy types a saved config names
-        from lerobot.configs.policies import PreTrainedConfig
-
-        _apply_inference_overrides(PreTrainedConfig.from_pretrained(str(policy_dir)), overrides, Path(policy_dir))
+        _apply_inference_overrides(_saved_config(Path(policy_dir)), overrides, Path(policy_dir))
     Path(out).mkdir(parents=True, exist_ok=True)
     job = _WorkerJob(str(Path(policy_dir).resolve()), adapter, device, task_name, setting, episodes, seed,
                      str(Path(out).resolve()), horizon, strip_frames, tuple(sorted((overrides or {}).items())))
@@ -504,4 +525,4 @@ def evaluate_policy(
                           on_result=(lambda k, res: on_rollout(res[0])) if on_rollout is not None else None)
     _, cameras, size = done[0]
     return _report(cameras, size, task_name, setting, seed, [d[0] for d in done], Path(out), label, adapter,
-                   time.perf_counter() - t0, min(workers, episodes))
+                   time.perf_counter() - t0, min(workers, episodes), overrides)

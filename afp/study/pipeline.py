@@ -114,14 +114,14 @@ def _rollout(cfg: StudyConfig, paths: StudyPaths, arm: ArmSpec, setting: str, po
 
 def success_curve(curves: dict[str, list[dict[str, Any]]], final: dict[str, dict[str, Any]], last_step: int,
                   episodes: int) -> dict[str, list[dict[str, Any]]]:
-    """Per setting, success against step: the earlier checkpoints' rollouts, then the final policy's first
-    ``episodes`` rollouts (the same scene seeds), each with its Wilson interval."""
+    """Per setting, success against step: each checkpoint's curve rollouts, and for the last step (when it has
+    none of its own) the final policy's first ``episodes`` rollouts (the same scene seeds); Wilson intervals."""
     from afp.diagnose.stats import wilson_interval
 
     out: dict[str, list[dict[str, Any]]] = {}
     for s, points in curves.items():
         rows = [{"step": p["step"], "successes": p["successes"], "episodes": p["episodes"]} for p in points]
-        if s in final:
+        if s in final and last_step not in {r["step"] for r in rows}:
             oks = [bool(r["success"]) for r in sorted(final[s]["rollouts"], key=lambda r: r["episode"])[:episodes]]
             rows.append({"step": last_step, "successes": sum(oks), "episodes": len(oks)})
         for r in rows:
@@ -170,8 +170,11 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
     pastes = sorted({a.paste for a in arms if a.paste > 0})
     rollouts = cfg.eval.settings if cfg.eval.episodes > 0 else []
     curve = {a.name for a in arms if a.name in cfg.eval.curve_arms} if cfg.eval.curve_episodes > 0 else set()
+    # The curve's last point reuses the final rollouts only when there are enough of them; else it is rolled out.
+    final_curve = cfg.eval.episodes < cfg.eval.curve_episodes
+    curve_steps = len(ks) - 1 + int(final_curve)
     total = (1 + len(settings) + 3 * predicted + len(kinds) + len(pastes) + int(sink_arms)
-             + len(arms) * (2 * len(ks) + len(rollouts)) + len(curve) * (len(ks) - 1) * len(cfg.eval.settings))
+             + len(arms) * (2 * len(ks) + len(rollouts)) + len(curve) * curve_steps * len(cfg.eval.settings))
     runner = StageRunner(out, cfg.fingerprint(), total, log=log)
     t0 = time.perf_counter()
     d = cfg.data
@@ -216,7 +219,7 @@ def run_study(cfg: StudyConfig, out: Path, *, fresh: bool = False, log: Callable
             segs.append(seg)
             evals.append(runner.run(f"evaluate_{arm.name}_{k}", f"arm {arm.name}: open-loop diagnosis at step {k}",
                                     lambda arm=arm, k=k, pol=seg["policy"]: _evaluate(cfg, paths, arm, k, pol)))
-            if arm.name in curve and k != ks[-1]:  # the final step's rollouts are the arm's own, below
+            if arm.name in curve and (k != ks[-1] or final_curve):  # else the final step's are the arm's own, below
                 for s in cfg.eval.settings:
                     curves.setdefault(s, []).append(runner.run(
                         f"curve_{arm.name}_{s}_{k}", f"arm {arm.name}: {cfg.eval.curve_episodes} rollouts in {s} at step {k}",

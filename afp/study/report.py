@@ -196,9 +196,10 @@ def render_html(result: dict[str, Any]) -> str:
                   for n, a in result["arms"].items() for st, pts in (a.get("success_curve") or {}).items()]
     if curve_rows:
         p.append("<h3>Closed-loop success against step</h3>" + _table(curve_rows))
+        last = ("the last step's are the first of the final policy's rollouts" if c["eval"]["episodes"] >= c["eval"]["curve_episodes"]
+                else "the last step is rolled out for the curve too, since the final rollouts are fewer")
         p.append(f"<p class='note'>Successes/rollouts [Wilson 95%] of the policy saved at each step, on the same scene seeds "
-                 f"from {c['eval']['seed']} at every step ({c['eval']['curve_episodes']} per setting; the last step's are the "
-                 "first of the final policy's rollouts).</p>")
+                 f"from {c['eval']['seed']} at every step ({c['eval']['curve_episodes']} per setting; {last}).</p>")
     p.append("<h2>Final measures per arm</h2>" + _img(result["figures"]["arms"], "arms"))
     s = result["seeds"]
     setup = [{"item": "task, images", "value": f"{c['data']['task']}, {c['data']['size']} px, {', '.join(c['data']['cameras'])}"},

@@ -231,6 +231,7 @@ def test_across_seed_section_repeats_the_per_seed_values_and_their_mean(two_seed
         "fewer than 3 seeds" in v for v in sec["verdicts"] if " across " in v)  # two seeds never decide
     html = (out / "report.html").read_text()
     assert "Across 2 training seeds" in html and "(training seed 1)" in html and "not produced" not in html
+    assert report["figures"]["seeds"] == str(out / "figures" / "seeds.png") and "alt='measures across training seeds'" in html
 
 
 def test_two_seed_rerun_resumes_every_stage(two_seed_demo):
@@ -243,6 +244,8 @@ def test_two_seed_rerun_resumes_every_stage(two_seed_demo):
 
 
 def test_preset_option_names_its_mistakes(tmp_path):
+    r = CliRunner().invoke(app, ["demo", "--quick", "--out", str(tmp_path / "y"), "--set", "eval.policy_overrides.chunk_size=2"])
+    assert r.exit_code == 2 and "only the inference fields" in r.output and not (tmp_path / "y").exists()  # before any stage
     r = CliRunner().invoke(app, ["demo", "--quick", "--preset", "long", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "contradict" in r.output
     r = CliRunner().invoke(app, ["demo", "--preset", "huge", "--out", str(tmp_path / "x")])

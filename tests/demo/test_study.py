@@ -32,6 +32,7 @@ def test_quick_study_runs_every_arm_and_checkpoint(quick_study):
     # success against step: the curve arm's earlier checkpoint is rolled out, right after its diagnosis
     i = stages.index("evaluate_afp_gt_3")
     assert stages[i + 1:i + 3] == ["curve_afp_gt_id_3", "curve_afp_gt_ood_3"] and "curve_direct_id_3" not in stages
+    assert "curve_afp_gt_id_6" in stages  # --quick has no final rollouts: the last step is rolled out for the curve
     for word in ("afp_gt", "shuffled", "OOD open-loop action error", "report.html"):
         assert word in output
 
@@ -45,7 +46,7 @@ def test_quick_study_report_has_table_convergence_and_seeds(quick_study):
     assert direct["segments"][-1]["afp"]["mode"] == "off" and afp["segments"][-1]["afp"]["mode"] == "pcgrad"
     assert [e["step"] for e in afp["evaluations"]] == [3, 6]
     curve = afp["success_curve"]
-    assert set(curve) == {"id", "ood"} and [q["step"] for q in curve["id"]] == [3]  # no final rollouts in --quick
+    assert set(curve) == {"id", "ood"} and [q["step"] for q in curve["id"]] == [3, 6]
     assert curve["id"][0]["episodes"] == 1 and 0 <= curve["id"][0]["wilson95"][0] <= curve["id"][0]["wilson95"][1] <= 1
     assert "success_curve" not in direct
     for e in afp["evaluations"]:

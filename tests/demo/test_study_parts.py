@@ -190,3 +190,5 @@ def test_success_curve_ends_with_the_final_policys_first_rollouts():
     rows = success_curve(early, final, 600, episodes=4)["id"]
     assert [(r["step"], r["successes"], r["episodes"]) for r in rows] == [(200, 1, 4), (400, 3, 4), (600, 3, 4)]
     assert rows[-1]["success_rate"] == 0.75 and rows[0]["wilson95"][0] < 0.25 < rows[0]["wilson95"][1]
+    own = {"id": [*early["id"], {"step": 600, "successes": 0, "episodes": 4}]}  # the last step rolled out for the curve
+    assert [r["successes"] for r in success_curve(own, final, 600, episodes=4)["id"]] == [1, 3, 0]

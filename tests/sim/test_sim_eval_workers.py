@@ -122,9 +122,18 @@ def test_rollout_overrides_change_how_chunks_are_executed(tiny_act):
     assert torch.equal(a, b)  # the same weights: the first action is the same
 
 
+def test_a_rollout_records_the_overrides_it_ran_with(tiny_act, tmp_path):
+    from afp.sim.evaluate import evaluate_policy
+
+    rep = evaluate_policy(tiny_act, "lift", "ood", 1, 21, tmp_path, horizon=2, overrides={"n_action_steps": 1})
+    assert rep.overrides == {"n_action_steps": 1}
+    assert json.loads((tmp_path / "results.json").read_text())["overrides"] == {"n_action_steps": 1}
+
+
 @pytest.mark.parametrize("overrides, words", [
     ({"chunk_size": 2}, "only the inference fields"),  # an architecture field: the weights would not fit
     ({"n_action_steps": 5}, "between 1 and the policy's chunk_size 4"),
+    ({"n_action_steps": 0}, "whole number >= 1"),
     ({"temporal_ensemble_coeff": 0.01}, "needs n_action_steps=1"),
 ])
 def test_bad_rollout_overrides_are_named(tiny_act, tmp_path, overrides, words):
