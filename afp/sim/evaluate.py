@@ -70,26 +70,20 @@ def load_policy_for_eval(policy_dir: str | Path, device: str = "cpu", overrides:
 
     ``overrides``: inference-only config fields (:data:`INFERENCE_FIELDS`), e.g. ``{"n_action_steps": 1}`` to
     re-plan every step instead of executing whole chunks."""
-    from afp.extras import require_package
-
-    require_package("lerobot", "lerobot")
-    import torch
-    from lerobot.configs.policies import PreTrainedConfig
-    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-
     path = Path(policy_dir)
     if not (path / "config.json").exists():
         raise EvalError(f"{path} is not a saved LeRobot policy (no config.json); pass the folder save_pretrained wrote")
     overrides = check_inference_overrides(overrides)
+    cfg = _saved_config(path)  # checks that LeRobot is installed first (an install hint, not an ImportError)
+    import torch
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg.device = device
+    _apply_inference_overrides(cfg, overrides, path)  # outside the try below: its errors name the override
     try:
-        cfg = PreTrainedConfig.from_pretrained(str(path))
-        cfg.device = device
-        _apply_inference_overrides(cfg, overrides, path)
         policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
     except Exception as e:  # noqa: BLE001 - LeRobot/draccus/safetensors raise many types for a damaged save
-        brief = " ".join(str(e).split())[:300]
-        raise EvalError(f"could not load the policy in {path} ({type(e).__name__}: {brief}); its config.json or "
-                        "weights are damaged or from another LeRobot version: save the policy again") from e
+        raise _damaged_save(path, e) from e
     policy.to(device).eval()
     try:
         pre, post = make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": device}})
@@ -105,12 +99,25 @@ def check_inference_overrides(overrides: dict[str, Any] | None) -> dict[str, Any
     if bad:
         raise EvalError(f"a rollout can change only the inference fields {', '.join(INFERENCE_FIELDS)} of a saved policy, "
                         f"not {', '.join(bad)}; fine-tune again to change the others")
-    steps = overrides.get("n_action_steps")
+    _check_chunk_execution(overrides.get("n_action_steps"), overrides.get("temporal_ensemble_coeff"))
+    return overrides
+
+
+def _check_chunk_execution(steps: Any, coeff: Any, chunk: int | None = None) -> None:
+    """How a policy executes its chunks must make sense: ``1 <= n_action_steps (<= chunk_size)``, and
+    ensembling only when re-planning every step. The overrides alone, then merged into a saved config."""
     if steps is not None and (not isinstance(steps, int) or isinstance(steps, bool) or steps < 1):
         raise EvalError(f"n_action_steps must be a whole number >= 1, got {steps!r}")
-    if overrides.get("temporal_ensemble_coeff") is not None and steps != 1:
+    if steps is not None and chunk is not None and steps > int(chunk):
+        raise EvalError(f"n_action_steps={steps} must be between 1 and the policy's chunk_size {chunk}")
+    if coeff is not None and steps != 1:
         raise EvalError("temporal_ensemble_coeff needs n_action_steps=1 (ensembling re-plans every step); set both")
-    return overrides
+
+
+def _damaged_save(path: Path, e: Exception) -> EvalError:
+    brief = " ".join(str(e).split())[:300]
+    return EvalError(f"could not load the policy in {path} ({type(e).__name__}: {brief}); its config.json or "
+                     "weights are damaged or from another LeRobot version: save the policy again")
 
 
 def _saved_config(path: Path) -> Any:
@@ -124,9 +131,7 @@ def _saved_config(path: Path) -> Any:
     try:
         return PreTrainedConfig.from_pretrained(str(path))
     except Exception as e:  # noqa: BLE001 - draccus/json raise many types for a damaged config
-        brief = " ".join(str(e).split())[:300]
-        raise EvalError(f"could not read the policy config in {path} ({type(e).__name__}: {brief}); "
-                        "save the policy again") from e
+        raise _damaged_save(path, e) from e
 
 
 def _apply_inference_overrides(cfg: Any, overrides: dict[str, Any], path: Path) -> None:
@@ -135,11 +140,8 @@ def _apply_inference_overrides(cfg: Any, overrides: dict[str, Any], path: Path) 
         if not hasattr(cfg, key):
             raise EvalError(f"the {cfg.type} policy in {path} has no {key!r} field; drop that rollout override")
         setattr(cfg, key, value)
-    steps, chunk = getattr(cfg, "n_action_steps", None), getattr(cfg, "chunk_size", None)
-    if steps is not None and (int(steps) < 1 or (chunk is not None and int(steps) > int(chunk))):
-        raise EvalError(f"n_action_steps={steps} must be between 1 and the policy's chunk_size {chunk}")
-    if getattr(cfg, "temporal_ensemble_coeff", None) is not None and steps != 1:  # the saved config's own value
-        raise EvalError("temporal_ensemble_coeff needs n_action_steps=1 (ensembling re-plans every step); set both")
+    _check_chunk_execution(getattr(cfg, "n_action_steps", None), getattr(cfg, "temporal_ensemble_coeff", None),
+                           getattr(cfg, "chunk_size", None))
 
 
 #: ``--adapter lerobot``: any checkpoint in LeRobot's format, whichever policy wrote it (the CLI's default).
@@ -519,7 +521,7 @@ def evaluate_policy(
         _apply_inference_overrides(_saved_config(Path(policy_dir)), overrides, Path(policy_dir))
     Path(out).mkdir(parents=True, exist_ok=True)
     job = _WorkerJob(str(Path(policy_dir).resolve()), adapter, device, task_name, setting, episodes, seed,
-                     str(Path(out).resolve()), horizon, strip_frames, tuple(sorted((overrides or {}).items())))
+                     str(Path(out).resolve()), horizon, strip_frames, tuple(sorted(overrides.items())))
     t0 = time.perf_counter()
     done = map_in_workers(_worker_rollout, [(job, i) for i in range(episodes)], workers,
                           on_result=(lambda k, res: on_rollout(res[0])) if on_rollout is not None else None)

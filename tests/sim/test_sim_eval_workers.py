@@ -140,9 +140,10 @@ def test_bad_rollout_overrides_are_named(tiny_act, tmp_path, overrides, words):
     from afp.sim.evaluate import evaluate_policy
 
     for workers in (1, 2):  # refused in this process, before any worker would start
-        with pytest.raises(EvalError, match=words):
+        with pytest.raises(EvalError, match=words) as e:
             evaluate_policy(tiny_act, "lift", "ood", 2, 21, tmp_path / f"w{workers}", workers=workers, horizon=2,
                             overrides=overrides)
+        assert "damaged" not in str(e.value)  # the override is named, not the saved policy blamed
 
 
 def test_overrides_are_checked_in_a_fresh_process(tiny_act, tmp_path):
