@@ -24,7 +24,7 @@ from pathlib import Path
 from afp.config import parse_set
 from afp.constants import MASK_STORE_DIRNAME
 from afp.demo.config import demo_config
-from afp.demo.pipeline import DemoPaths, _eval_stage, _finetune_stage, collect_stage, machine_facts
+from afp.demo.pipeline import DemoPaths, _eval_stage, collect_stage, finetune_stage, machine_facts
 
 
 def _training_key(config: dict) -> str:
@@ -56,7 +56,7 @@ def run_candidate(name: str, sets: list[str], out: Path, rollouts: int, finished
         row["wall_s"]["collect"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         # AFP off; the ground-truth masks are read only to monitor L_AFP, as in the demo's direct run.
-        ft = _finetune_stage(cfg, paths, "direct", str(paths.train_set / MASK_STORE_DIRNAME))
+        ft = finetune_stage(cfg, paths, "direct", str(paths.train_set / MASK_STORE_DIRNAME))
         row["finetune"] = {k: ft[k] for k in ("steps", "first", "last")}
         row["wall_s"]["finetune"] = round(time.perf_counter() - t0, 1)
         policy = ft["policy"]

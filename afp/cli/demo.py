@@ -14,7 +14,7 @@ from afp.errors import UserError
 
 def demo_cmd(
     quick: Annotated[bool, typer.Option("--quick", help="Tiny everything (~3 min): checks the pipeline, not the science. Same as --preset quick.")] = False,
-    preset: Annotated[Optional[str], typer.Option("--preset", help="quick, full (the default) or long (3 training seeds, 30 rollouts per cell, 700 steps as full; about 3 h of single-thread stage time, estimated, not yet timed).")] = None,
+    preset: Annotated[Optional[str], typer.Option("--preset", help="quick, full (the default), long (3 training seeds, 30 rollouts per cell, 700 steps as full; about 3 h of single-thread stage time, estimated, not yet timed) or gpu (10k-step fine-tunes handed to a CUDA device with scripts/gpu_demo.py; the rest runs here).")] = None,
     out: Annotated[Optional[Path], out_option("Output folder (default runs/demo, runs/demo_quick or runs/demo_long).")] = None,
     masks: Annotated[str, typer.Option("--masks", help="predicted (masker, the full AFP loop) or gt (ground truth, to compare).")] = "predicted",
     set_: Annotated[Optional[list[str]], set_option("Override a demo field: policy.lam=3, eval.episodes=20.")] = None,

@@ -6,7 +6,8 @@ The full preset is sized for about 15 minutes on 2 CPU cores; ``quick`` only che
 runs end to end (a few episodes, a few optimiser steps), it says nothing about AFP. ``long`` is the full
 preset with three training seeds and 30 rollouts per cell, at the full preset's 700 steps: 1500 steps
 would not fit its 2 h on 2 cores (estimated from the full preset's stage times), and more steps did not raise success in any run so far (docs/demo.md).
-With several seeds the report adds an across-seed table (:mod:`afp.demo.seeds`).
+With several seeds the report adds an across-seed table (:mod:`afp.demo.seeds`). ``gpu`` fine-tunes for 10k steps
+on a CUDA device and does the rest here (:mod:`afp.demo.gpu`).
 """
 
 from __future__ import annotations
@@ -66,6 +67,15 @@ class PolicyPlan(_Strict):
     mode: Literal["pcgrad", "weighted"] = "pcgrad"
     overrides: dict[str, Any] = Field(default_factory=dict, description="ACT config fields (chunk_size, dim_model, ...)")
     log_every: int = Field(25, ge=1)
+    device: str = Field("cpu", description="where the fine-tunes run: cpu, or cuda[:N] (the gpu preset; see docs/demo.md)")
+    num_workers: int = Field(0, ge=0, description="data-loader processes of each fine-tune")
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, v: str) -> str:
+        if not (v == "cpu" or v == "cuda" or (v.startswith("cuda:") and v[5:].isdigit())):
+            raise ValueError(f"policy.device must be cpu, cuda or cuda:N, got {v!r}")
+        return v
 
     @field_validator("seeds")
     @classmethod
@@ -75,12 +85,14 @@ class PolicyPlan(_Strict):
         return v
 
     @model_serializer(mode="wrap")
-    def _drop_unset_seeds(self, handler: Any) -> dict[str, Any]:
-        # Unset ``seeds`` is left out of dumps, so configs (and fingerprints) from before the field existed
-        # stay the same: a resumed full or quick demo, or an ``afp study``, is not refused as another config.
+    def _drop_defaults_added_later(self, handler: Any) -> dict[str, Any]:
+        # Fields added after demos were run (unset ``seeds``, device cpu, no loader workers) are left out of
+        # dumps at their defaults, so configs (and fingerprints) from before them stay the same: a resumed
+        # full, quick or long demo, or an ``afp study``, is not refused as another config.
         data = handler(self)
-        if self.seeds is None:
-            data.pop("seeds", None)
+        for key, default in (("seeds", None), ("device", "cpu"), ("num_workers", 0)):
+            if data.get(key, default) == default:
+                data.pop(key, None)
         return data
 
     def training_seeds(self) -> list[int]:
@@ -119,7 +131,7 @@ class EvalPlan(_Strict):
 
 
 class DemoConfig(_Strict):
-    preset: Literal["full", "quick", "long"] = "full"
+    preset: Literal["full", "quick", "long", "gpu"] = "full"
     masks: Literal["predicted", "gt"] = Field("predicted", description="masks the AFP run trains on")
     data: DataPlan = Field(default_factory=DataPlan)
     masker: MaskerPlan = Field(default_factory=MaskerPlan)
@@ -171,7 +183,18 @@ LONG: dict[str, Any] = {
     "eval": {"episodes": 30},
 }
 
-PRESETS: dict[str, dict[str, Any]] = {"full": {}, "quick": QUICK, "long": LONG}
+#: The fine-tunes on a CUDA device, everything else here: ``afp demo --preset gpu`` collects, trains the masker
+#: and predicts masks on this machine, then stops before the first fine-tune with the hand-off commands
+#: (:mod:`afp.demo.gpu`); once the policies are back it diagnoses and rolls out here. 10k steps is a guess
+#: sized to a 10-minute device call, not a measured fit: the device script stops at its first 200 steps
+#: if their rate projects past its budget, and says what rate it measured.
+GPU: dict[str, Any] = {
+    "preset": "gpu",
+    "policy": {"steps": 10_000, "device": "cuda", "num_workers": 4, "log_every": 100},
+    "eval": {"episodes": 30},
+}
+
+PRESETS: dict[str, dict[str, Any]] = {"full": {}, "quick": QUICK, "long": LONG, "gpu": GPU}
 
 
 def demo_config(quick: bool = False, overrides: dict[str, Any] | None = None, *, preset: str | None = None) -> DemoConfig:

@@ -154,20 +154,47 @@ def mask_quality(predicted: Path, truth: Path) -> dict[str, Any]:
             "note": "masker never saw these episodes; ground truth from MuJoCo segmentation"}
 
 
-def _finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str, *, seed: int | None = None) -> dict[str, Any]:
-    """Fine-tune ``which`` into ``paths.runs[which]`` with training seed ``seed`` (None: ``cfg.policy.seed``)."""
+def _afp_settings(cfg: DemoConfig, which: str) -> dict[str, Any]:
+    p = cfg.policy
+    return {"lam": p.lam, "mode": p.mode} if which == "afp" else {"lam": 0.0, "mode": "off", "monitor": True}
+
+
+class NeedsDeviceError(DemoStateError):
+    """A fine-tune stage is configured for CUDA and this machine has none: the stages before it are saved,
+    and the fine-tunes are handed to a device machine (:mod:`afp.demo.gpu`)."""
+
+
+def finetune_config(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str, *, seed: int | None = None,
+                    device: str | None = None) -> Any:
+    """The :class:`~afp.config.FinetuneConfig` of the demo's ``which`` run (``device``: run it elsewhere than
+    ``cfg.policy.device``, as the device hand-off's CPU check does)."""
     from afp.config import FinetuneConfig
-    from afp.trainer import finetune
 
     p = cfg.policy
-    seed = p.seed if seed is None else seed
-    out = paths.runs[which]
-    afp = {"lam": p.lam, "mode": p.mode} if which == "afp" else {"lam": 0.0, "mode": "off", "monitor": True}
-    fc = FinetuneConfig(
-        adapter=p.adapter, dataset=str(paths.train_set), masks=masks, policy=dict(p.overrides), output_dir=out,
-        steps=p.steps, batch_size=p.batch_size, seed=seed, log_every=p.log_every, save_every=max(p.log_every, p.steps // 4),
-        keep_checkpoints=1, optim={"lr": p.lr}, afp=afp,
+    return FinetuneConfig(
+        adapter=p.adapter, dataset=str(paths.train_set), masks=masks, policy=dict(p.overrides), output_dir=paths.runs[which],
+        steps=p.steps, batch_size=p.batch_size, seed=p.seed if seed is None else seed, log_every=p.log_every,
+        save_every=max(p.log_every, p.steps // 4), keep_checkpoints=1, optim={"lr": p.lr}, afp=_afp_settings(cfg, which),
+        device=device or p.device, num_workers=p.num_workers,
     )  # fmt: skip
+
+
+def finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str, *, seed: int | None = None,
+                   device: str | None = None) -> dict[str, Any]:
+    """Fine-tune ``which`` into ``paths.runs[which]`` with training seed ``seed`` (None: ``cfg.policy.seed``)
+    (a stage of the demo, and what the device hand-off runs there)."""
+    from afp.trainer import finetune
+
+    fc = finetune_config(cfg, paths, which, masks, seed=seed, device=device)
+    if fc.device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise NeedsDeviceError(
+                f"the {cfg.preset} preset fine-tunes on {fc.device} and this machine has no CUDA device; the stages "
+                f"before it are saved in {paths.out}. Hand the fine-tunes to a device machine: python scripts/gpu_demo.py "
+                f"pack {paths.out} (it prints the device calls), then rerun this command")
+    seed, out, afp = fc.seed, fc.output_dir, _afp_settings(cfg, which)
     from afp.checkpoint import has_checkpoints
 
     resume = has_checkpoints(out)  # not just the folder: a kill during the first save leaves only a temporary
@@ -217,6 +244,22 @@ def machine_facts() -> dict[str, Any]:
 
 def _seed_tag(seed: int, several: bool) -> str:
     return f"_s{seed}" if several else ""
+
+
+def finetune_stages(cfg: DemoConfig) -> list[dict[str, Any]]:
+    """The fine-tune stages of ``cfg``'s demo, in order: name, title, policy, seed and run folder relative to
+    the demo folder (what the device hand-off runs elsewhere and records back)."""
+    seeds = cfg.policy.training_seeds()
+    several = len(seeds) > 1
+    rel = DemoPaths(Path())
+    stages = []
+    for k in seeds:
+        runs = (rel.for_seed(k) if several else rel).runs
+        for p in POLICIES:
+            stages.append({"name": f"finetune_{p}{_seed_tag(k, several)}", "policy": p, "seed": k, "several": several,
+                           "title": f"fine-tune ACT {p} ({cfg.policy.steps} steps{f', seed {k}' if several else ''})",
+                           "run": runs[p].as_posix(), "log": (runs[p] / "log.jsonl").as_posix()})
+    return stages
 
 
 def stage_names(cfg: DemoConfig) -> list[str]:
@@ -273,12 +316,14 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
         masks = str(paths.train_set / MASK_STORE_DIRNAME)
     seeds = cfg.policy.training_seeds()
     several = len(seeds) > 1
+    fine_tunes = finetune_stages(cfg)
     per_seed: dict[str, dict[str, Any]] = {}
     for k in seeds:
         sp = paths.for_seed(k) if several else paths
         tag, note = _seed_tag(k, several), (f", seed {k}" if several else "")
-        runs = {p: runner.run(f"finetune_{p}{tag}", f"fine-tune ACT {p} ({cfg.policy.steps} steps{note})",
-                              lambda p=p, sp=sp, k=k: _finetune_stage(cfg, sp, p, masks, seed=k)) for p in POLICIES}
+        runs = {r["policy"]: runner.run(r["name"], r["title"],
+                                        lambda p=r["policy"], sp=sp, k=k: finetune_stage(cfg, sp, p, masks, seed=k))
+                for r in fine_tunes if r["seed"] == k}
         policies = {p: runs[p]["policy"] for p in POLICIES}
         diag = runner.run(f"diagnose{tag}",
                           f"grounding and open-loop diagnosis on held-out {', '.join(diag_settings)} frames{note}",

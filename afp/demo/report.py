@@ -256,6 +256,12 @@ def _setup_rows(result: dict[str, Any]) -> list[dict[str, Any]]:
         {"item": "diagnosis", "value": f"{c['eval']['diag_frames']} seeded frames per setting over {c['data']['diag_episodes']} episodes; Soft-IoU, EMD (full and object-only masks), cue/distractor attention share, open-loop action error; 95% bootstrap intervals resampling episodes"},
         {"item": "machine", "value": ", ".join(f"{k} {v}" for k, v in result["machine"].items())},
     ]  # fmt: skip
+    runs = [r for run in ([result] if "finetune" in result else result.get("per_seed", {}).values())
+            for r in run["finetune"].values()]
+    elsewhere = {json.dumps(r["device"], sort_keys=True): r["device"] for r in runs if r.get("device")}
+    for d in elsewhere.values():  # the gpu preset's fine-tunes, run on a device machine (afp.demo.gpu)
+        rows.append({"item": "fine-tunes trained on", "value": f"{d.get('gpu') or 'cpu'} (torch {d.get('torch')}, CUDA "
+                     f"{d.get('cuda')}, {d.get('parallel_runs', 1)} runs at once); the rest on the machine above"})
     return rows
 
 

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 from afp.demo.config import demo_config
-from afp.demo.pipeline import DemoPaths, _finetune_stage
+from afp.demo.pipeline import DemoPaths, finetune_stage
 from afp.mask_store import MaskStore
 
 TINY = {"dim_model": 32, "n_heads": 4, "dim_feedforward": 64, "n_encoder_layers": 1, "chunk_size": 4, "n_action_steps": 4}
@@ -36,7 +36,7 @@ def test_a_kill_inside_the_first_checkpoint_save_does_not_block_the_rerun(tmp_pa
     (run / "checkpoints" / ".tmp_step_00000001_4242").mkdir(parents=True)
     (run / "checkpoints" / ".tmp_step_00000001_4242" / "trainable.safetensors").write_bytes(b"\0" * 10)
     (run / "log.jsonl").write_text('{"step": 1}\n')
-    res = _finetune_stage(cfg, paths, "direct", str(toy_dataset / "afp_masks"))
+    res = finetune_stage(cfg, paths, "direct", str(toy_dataset / "afp_masks"))
     assert res["steps"] == 2 and Path(res["policy"]).is_dir()
     assert not [p for p in (run / "checkpoints").iterdir() if p.name.startswith(".")]
 
