@@ -51,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         elif a.cmd == "receive":
             gpu.receive(gpu_dir)
         elif a.cmd == "run":
-            gpu.run_device(gpu_dir, out, device=a.device)
+            t0 = os.environ.get("AFP_CALL_T0")
+            gpu.run_device(gpu_dir, out, device=a.device, started=float(t0) if t0 else None)
         elif a.cmd == "fetch":
             gpu.fetch(gpu_dir, a.name, out)
         else:

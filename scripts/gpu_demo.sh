@@ -4,6 +4,7 @@
 # A load's files move into .gpu/in; the first load's wheels (what the device image lacks for a fine-tune)
 # are installed once into .gpu/site, without their dependencies: the image's torch and numpy are used.
 set -euo pipefail
+export AFP_CALL_T0=${AFP_CALL_T0:-$(date +%s)}  # when the call began: the run's deadline leaves time to return
 cd "$(dirname "$0")/.."
 G=${AFP_GPU_DIR:-.gpu}
 mkdir -p "$G/in"
@@ -12,8 +13,9 @@ for d in "$G"/load*/; do
   mv -f "$d"* "$G/in/" && rmdir "$d"
 done
 if compgen -G "$G/in/*.whl" >/dev/null && [ ! -f "$G/site/.installed" ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$G/site" "$G"/in/*.whl
-  touch "$G/site/.installed"
+  rm -rf "$G/site.tmp" "$G/site"  # into a temporary first: a failed install leaves nothing that looks installed
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$G/site.tmp" "$G"/in/*.whl
+  touch "$G/site.tmp/.installed" && mv "$G/site.tmp" "$G/site"
 fi
 case $G in /*) SITE=$G/site ;; *) SITE=$PWD/$G/site ;; esac
 export PYTHONPATH="$SITE:$PWD:$PWD/plugins/afp-adapter-pi0/src:$PWD/integrations/lerobot-train/src${PYTHONPATH:+:$PYTHONPATH}"

@@ -165,27 +165,28 @@ class NeedsDeviceError(DemoStateError):
 
 
 def finetune_config(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str, *, seed: int | None = None,
-                    device: str | None = None) -> Any:
+                    device: str | None = None, save_every: int | None = None) -> Any:
     """The :class:`~afp.config.FinetuneConfig` of the demo's ``which`` run (``device``: run it elsewhere than
-    ``cfg.policy.device``, as the device hand-off's CPU check does)."""
+    ``cfg.policy.device``, as the device hand-off's CPU check does; ``save_every``: another checkpoint period,
+    as the device run takes, whose checkpoints would never come back)."""
     from afp.config import FinetuneConfig
 
     p = cfg.policy
     return FinetuneConfig(
         adapter=p.adapter, dataset=str(paths.train_set), masks=masks, policy=dict(p.overrides), output_dir=paths.runs[which],
         steps=p.steps, batch_size=p.batch_size, seed=p.seed if seed is None else seed, log_every=p.log_every,
-        save_every=max(p.log_every, p.steps // 4), keep_checkpoints=1, optim={"lr": p.lr}, afp=_afp_settings(cfg, which),
+        save_every=save_every or max(p.log_every, p.steps // 4), keep_checkpoints=1, optim={"lr": p.lr}, afp=_afp_settings(cfg, which),
         device=device or p.device, num_workers=p.num_workers,
     )  # fmt: skip
 
 
 def finetune_stage(cfg: DemoConfig, paths: DemoPaths, which: str, masks: str, *, seed: int | None = None,
-                   device: str | None = None) -> dict[str, Any]:
+                   device: str | None = None, save_every: int | None = None) -> dict[str, Any]:
     """Fine-tune ``which`` into ``paths.runs[which]`` with training seed ``seed`` (None: ``cfg.policy.seed``)
     (a stage of the demo, and what the device hand-off runs there)."""
     from afp.trainer import finetune
 
-    fc = finetune_config(cfg, paths, which, masks, seed=seed, device=device)
+    fc = finetune_config(cfg, paths, which, masks, seed=seed, device=device, save_every=save_every)
     if fc.device.startswith("cuda"):
         import torch
 
@@ -343,5 +344,9 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
         result.update(per_seed[str(seeds[0])])
     result["stages"] = runner.wall_times()
     result["wall_seconds_this_invocation"] = time.perf_counter() - t_start
-    result["stages_total_seconds"] = float(np.sum([s["seconds"] for s in result["stages"]]))
+    # Stages run elsewhere (the gpu preset's fine-tunes, in parallel on a device) are not this machine's time.
+    result["stages_total_seconds"] = float(np.sum([s["seconds"] for s in result["stages"] if not s.get("where")]))
+    elsewhere = [s["seconds"] for s in result["stages"] if s.get("where")]
+    if elsewhere:
+        result["device_stages_seconds"] = float(np.sum(elsewhere))
     return build_report(result, paths)

@@ -393,8 +393,10 @@ def _seeds_parts(result: dict[str, Any]) -> list[str]:
 
 
 def _tail_parts(result: dict[str, Any]) -> list[str]:
-    times = [{"stage": s["title"], "seconds": f"{s['seconds']:.1f}"} for s in result["stages"]]
-    times.append({"stage": "total (all stages)", "seconds": f"{result['stages_total_seconds']:.1f}"})
+    times = [{"stage": s["title"] + (f" (on the {s['where']}, in parallel)" if s.get("where") else ""),
+              "seconds": f"{s['seconds']:.1f}"} for s in result["stages"]]
+    here = " on this machine" if result.get("device_stages_seconds") else ""
+    times.append({"stage": f"total (all stages{here})", "seconds": f"{result['stages_total_seconds']:.1f}"})
     return ["<h2>Wall time per stage</h2>" + _table(times),
             "<h2>Reproduce</h2><p>The full configuration is in <code>report.json</code> (<code>config</code>) and "
             f"<code>demo_config.json</code>; fingerprint <code>{result['fingerprint']}</code>. "

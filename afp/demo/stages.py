@@ -77,13 +77,14 @@ class StageRunner:
         self.log(f"{head}: {seconds:.0f} s")
         return result
 
-    def adopt(self, name: str, title: str, seconds: float, result: dict[str, Any]) -> None:
-        """Record stage ``name`` as finished elsewhere (the gpu preset's fine-tunes, run on a device machine);
-        its outputs must already be in place. A stage recorded already is refused, not overwritten."""
+    def adopt(self, name: str, title: str, seconds: float, result: dict[str, Any], *, where: str) -> None:
+        """Record stage ``name`` as finished on ``where`` (the gpu preset's fine-tunes, run on a device
+        machine); its outputs must already be in place. A stage recorded already is refused, not overwritten."""
         if name in self.stages:
             raise DemoStateError(f"stage {name} is recorded already in {self.path}; it is not replaced")
-        self.stages[name] = {"title": title, "seconds": seconds, "result": result}
+        self.stages[name] = {"title": title, "seconds": seconds, "result": result, "where": where}
         atomic_write_text(self.path, json.dumps(self.state, indent=2))
 
     def wall_times(self) -> list[dict[str, Any]]:
-        return [{"stage": k, "title": v["title"], "seconds": v["seconds"]} for k, v in self.stages.items()]
+        return [{"stage": k, "title": v["title"], "seconds": v["seconds"], **({"where": v["where"]} if v.get("where") else {})}
+                for k, v in self.stages.items()]

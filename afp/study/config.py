@@ -106,6 +106,9 @@ class StudyConfig(_Strict):
             raise ValueError("a sink_aware arm needs the 'direct' arm (its sinks are estimated from the direct policy)")
         if self.policy.seeds is not None:
             raise ValueError("policy.seeds is an afp demo option; afp study trains every arm with one seed (policy.seed)")
+        if self.policy.device != "cpu" or self.policy.num_workers != 0:
+            raise ValueError("policy.device and policy.num_workers are afp demo options (its gpu preset); afp study "
+                             "fine-tunes its arms here, on the CPU, in the main process")
         unknown = [a for a in self.eval.curve_arms if a not in names]
         if unknown and self.eval.curve_episodes > 0:
             raise ValueError(f"eval.curve_arms names arms that are not in the study: {unknown}; arms: {names}")
