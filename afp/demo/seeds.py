@@ -165,7 +165,8 @@ def _overlap(a: dict[str, Any], b: dict[str, Any]) -> bool:
 
 
 def seed_verdicts(section: dict[str, Any]) -> list[str]:
-    """One sentence per measure, decided by the two policies' t-intervals over seeds (and pooled success)."""
+    """One sentence per measure, decided by the two policies' t-intervals over seeds, and where those overlap by
+    the paired per-seed difference's t-interval (and pooled success)."""
     n = section["n"]
     out = []
     for label, m in section["measures"].items():
@@ -177,7 +178,17 @@ def seed_verdicts(section: dict[str, Any]) -> list[str]:
         if min(a["n"], d["n"]) < MIN_UNITS:
             out.append(head + f"no difference resolved: fewer than {MIN_UNITS} seeds with a value decide nothing.")
         elif _overlap(a, d):
-            out.append(head + "no difference resolved (the intervals overlap).")
+            # The design pairs the policies by seed (same data order and init seed), so a difference every seed
+            # shows can be resolved while seed-to-seed spread makes the two intervals overlap: say both.
+            diff = m.get("afp_minus_direct")
+            if diff and diff["n"] >= MIN_UNITS and math.isfinite(diff["lo"]) and (diff["lo"] > 0 or diff["hi"] < 0):
+                vals = [v for v in diff["per_seed"].values() if v is not None and math.isfinite(v)]
+                lower = diff["hi"] < 0
+                same = sum((v < 0) if lower else (v > 0) for v in vals)
+                out.append(head + f"the two intervals overlap, but paired seed by seed AFP minus direct is {_fmt(diff, digits)}, "
+                           f"which excludes 0 (AFP {'lower' if lower else 'higher'} in {same} of {len(vals)} seeds).")
+            else:
+                out.append(head + "no difference resolved (the intervals overlap).")
         else:
             out.append(head + f"AFP's is {'higher' if a['mean'] > d['mean'] else 'lower'}; the intervals do not overlap.")
     for s, c in section["success_pooled"].items():

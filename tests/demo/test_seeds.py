@@ -91,6 +91,16 @@ def test_seed_verdicts_claim_only_what_the_intervals_separate():
     assert "fewer than 3 seeds" in next(x for x in seed_verdicts(across_seeds(two, ["id"])) if x.startswith("Soft-IoU ID"))
 
 
+def test_a_difference_every_seed_shows_is_named_even_when_the_intervals_overlap():
+    # Direct's Soft-IoU spreads widely between seeds; AFP is 0.09-0.11 above it in each: paired, that is resolved.
+    per_seed = {str(k): _run(d, d + g, {"direct": [False], "afp": [False]})
+                for k, (d, g) in enumerate([(0.2, 0.10), (0.5, 0.11), (0.8, 0.09)])}
+    v = seed_verdicts(across_seeds(per_seed, ["id"]))
+    iou_id = next(x for x in v if x.startswith("Soft-IoU ID"))
+    assert "the two intervals overlap, but paired seed by seed AFP minus direct is 0.100 [0.075, 0.125]" in iou_id
+    assert "(AFP higher in 3 of 3 seeds)" in iou_id
+
+
 def test_long_preset_and_seeds_leave_the_other_presets_alone():
     long, full, quick = demo_config(preset="long"), demo_config(), demo_config(quick=True)
     assert long.preset == "long" and long.policy.training_seeds() == [0, 1, 2]

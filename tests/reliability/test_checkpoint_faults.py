@@ -230,9 +230,15 @@ def test_first_signal_asks_to_stop_a_second_one_acts_at_once():
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with _StopSignals() as stop:
         os.kill(os.getpid(), signal.SIGTERM)
-        time.sleep(0.01)
+        # A signal may land on another thread and reach Python's main thread later: wait for it (up to 5 s)
+        # instead of a fixed 10 ms, which a loaded machine overran (the full suite at load 5, 2026-12-24).
+        for _ in range(500):
+            if stop.signum is not None:
+                break
+            time.sleep(0.01)
         assert stop.signum == signal.SIGTERM
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(0.01)
+            for _ in range(500):
+                time.sleep(0.01)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
