@@ -227,11 +227,21 @@ def test_an_output_folder_under_a_file_is_refused_before_anything_is_written(toy
 def test_first_signal_asks_to_stop_a_second_one_acts_at_once():
     from afp.trainer import _StopSignals
 
+    # A known previous SIGINT handler: earlier tests in the same process can leave SIG_IGN there (after an
+    # in-process quick `afp demo` it was SIG_IGN, 2026-12-24; source not found yet), and re-raising into an
+    # ignored signal raises nothing.
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _first_then_second_signal(_StopSignals)
+    finally:
+        signal.signal(signal.SIGINT, inherited)
+
+
+def _first_then_second_signal(_StopSignals) -> None:
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with _StopSignals() as stop:
         os.kill(os.getpid(), signal.SIGTERM)
-        # A signal may land on another thread and reach Python's main thread later: wait for it (up to 5 s)
-        # instead of a fixed 10 ms, which a loaded machine overran (the full suite at load 5, 2026-12-24).
+        # Python runs the handler in its main thread at the next check: wait for it (up to 5 s), not a fixed 10 ms.
         for _ in range(500):
             if stop.signum is not None:
                 break
