@@ -285,8 +285,10 @@ _register_task_modules()
 PARTS_DIRNAME = "afp_mask_parts"
 """Folder inside a collected dataset with one mask store per part (``<dataset>/afp_mask_parts/<part>``)."""
 
-SHORTCUT_CUES: dict[str, tuple[str, ...]] = {"lift_cue": ("cue_",)}
-"""Body-name prefixes of each task's designed shortcut cue (not relevant; the mask leaves it out)."""
+SHORTCUT_CUES: dict[str, tuple[str, ...]] = {"lift_cue": ("cue_",), "reach_cue": ("cue_",)}
+"""Body-name prefixes of each task's designed shortcut cue (not relevant; the mask leaves it out). Every task
+built on the lift_cue scenes has the cue: without an entry here its cue share and its ood_cue /
+ood_distractors splits were not measured (reach_cue until 2026-12-24)."""
 
 
 def part_prefixes(task: TaskSpec) -> dict[str, tuple[str, ...]]:

@@ -80,3 +80,14 @@ def test_reach_cue_expert_touches_the_cube_and_success_needs_the_cube():
         assert not env._check_success()  # the start pose is no success either
     finally:
         env.close()
+
+
+def test_every_task_on_the_cue_scenes_measures_its_cue_and_splits_its_ood():
+    # reach_cue shares lift_cue's scenes (the cue moves in OOD) but was missing from SHORTCUT_CUES: its
+    # diagnosis had no cue share and no ood_cue / ood_distractors split.
+    from afp.sim.tasks import get_task, ood_splits, part_prefixes
+
+    for name in ("lift_cue", "reach_cue"):
+        task = get_task(name)
+        assert ood_splits(task) == ("ood", "ood_cue", "ood_distractors")
+        assert part_prefixes(task)["cue"] == ("cue_",)
