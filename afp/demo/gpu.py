@@ -194,7 +194,7 @@ def pack(demo: Path, repo: Path, *, wheels: bool = True, budget_s: int = 480, pr
         raise HandoffError(f"the working tree is {code / 2**20:.1f} MiB, which leaves no room in a {call_bytes / 2**20:.0f} MiB "
                            "call; remove untracked files that git does not ignore from the checkout")
     paths = DemoPaths(demo)
-    masks = paths.predicted_masks if cfg.masks == "predicted" else paths.train_set / MASK_STORE_DIRNAME
+    masks = paths.training_masks(cfg.masks)
     gpu = into or repo / GPU_DIR
     building = gpu.with_name(gpu.name + ".building")
     shutil.rmtree(building, ignore_errors=True)
@@ -326,18 +326,6 @@ def device_facts() -> dict[str, Any]:
             "cuda": torch.version.cuda, "python": platform.python_version(), "cpus": os.cpu_count()}
 
 
-def _rows(log_file: Path) -> list[dict[str, Any]]:
-    if not log_file.is_file():
-        return []
-    rows = []
-    for line in log_file.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass  # the line being written
-    return rows
-
-
 def project_seconds(logs: list[list[dict[str, Any]]], elapsed: float, steps: int) -> tuple[float, float]:
     """Seconds from the start until every run reaches ``steps``, from each run's last logged window (its
     ``wall_s`` is that window's time, over ``steps_in_window`` steps), and the slowest run's seconds per step."""
@@ -351,6 +339,8 @@ def run_device(gpu: Path, out: Path, *, device: str | None = None, started: floa
     """Unpack, fine-tune every run of the plan at once, pack each run folder into parts and put the first run's
     parts into ``out``. ``device`` overrides the plan's (``cpu`` checks the hand-off on a machine without a GPU);
     ``started``: when the call began (``time.time()``), so the deadline leaves time to return the runs."""
+    from afp.curves import read_jsonl
+
     plan = _device_plan(gpu)
     missing = receive(gpu, log=lambda m: None, check_imports=False)["missing"]
     if missing:
@@ -397,16 +387,19 @@ def run_device(gpu: Path, out: Path, *, device: str | None = None, started: floa
             if time.time() > deadline:
                 raise HandoffError(f"the fine-tunes were still running {CALL_LIMIT_S - RETURN_RESERVE_S} s into the call; "
                                    f"stopped so the call can return. Hand off a new demo (--out) with fewer --set policy.steps")
-            logs = [_rows(demo / r["log"]) for r in plan["runs"]]
-            if checked or not all(rows and rows[-1]["step"] >= min(probe, steps) for rows in logs):
+            if checked:
+                continue  # the rate is checked once; after it only failures and the deadline are watched
+            logs = [read_jsonl(demo / r["log"]) for r in plan["runs"]]
+            if not all(rows and rows[-1]["step"] >= min(probe, steps) for rows in logs):
                 continue
             checked = True
             elapsed = time.perf_counter() - t0
             projected, per_step = project_seconds(logs, elapsed, steps)
-            log(f"at step {min(rows[-1]['step'] for rows in logs)}: {1 / per_step:.1f} steps/s for the slowest of "
-                f"{len(procs)} parallel runs, {elapsed:.0f} s so far; {steps} steps project to {projected:.0f} s of a {budget} s budget")
+            step_now = min(rows[-1]["step"] for rows in logs)
+            log(f"at step {step_now}: {1 / per_step:.1f} steps/s for the slowest of {len(procs)} parallel runs, "
+                f"{elapsed:.0f} s so far; {steps} steps project to {projected:.0f} s of a {budget} s budget")
             if projected > budget:
-                fit = max(100, int((budget - (elapsed - min(rows[-1]["step"] for rows in logs) * per_step)) / per_step * 0.9) // 100 * 100)
+                fit = max(100, int((budget - (elapsed - step_now * per_step)) / per_step * 0.9) // 100 * 100)
                 raise HandoffError(
                     f"{steps} steps would take about {projected:.0f} s here, past the {budget} s budget (measured "
                     f"{1 / per_step:.1f} steps/s); hand off a new demo (another --out: policy.steps is part of its "
@@ -443,7 +436,6 @@ def run_device(gpu: Path, out: Path, *, device: str | None = None, started: floa
 def run_one(demo: Path, name: str, device: str | None = None) -> None:
     """One fine-tune of the plan, in its own process (what :func:`run_device` starts for each). It saves no
     checkpoint before its end: the device forgets them with the machine, and they cost device time."""
-    from afp.constants import MASK_STORE_DIRNAME
     from afp.demo.config import DemoConfig
     from afp.demo.pipeline import DemoPaths, finetune_stage, finetune_stages
 
@@ -451,7 +443,7 @@ def run_one(demo: Path, name: str, device: str | None = None) -> None:
     r = next(r for r in finetune_stages(cfg) if r["name"] == name)
     paths = DemoPaths(demo, tuple(cfg.diagnosis_settings()), tuple(dict.fromkeys(cfg.eval.settings)))
     sp = paths.for_seed(r["seed"]) if r["several"] else paths
-    masks = paths.predicted_masks if cfg.masks == "predicted" else paths.train_set / MASK_STORE_DIRNAME
+    masks = paths.training_masks(cfg.masks)
     t0 = time.perf_counter()
     result = finetune_stage(cfg, sp, r["policy"], str(masks), seed=r["seed"], device=device, save_every=cfg.policy.steps)
     result["device_seconds"] = time.perf_counter() - t0

@@ -62,6 +62,10 @@ class DemoPaths:
         self.figures = out / "figures"
         self.run_figures = per_seed(self.figures)  # the training curves and measures of this seed's runs
 
+    def training_masks(self, masks: str) -> Path:
+        """The mask store the fine-tunes train on (``DemoConfig.masks``): the masker's predictions or the ground truth."""
+        return self.predicted_masks if masks == "predicted" else self.train_set / MASK_STORE_DIRNAME
+
     def for_seed(self, seed: int) -> "DemoPaths":
         """The same demo's paths for training seed ``seed`` of a several-seed run."""
         return DemoPaths(self.out, tuple(self.diag), self.eval_settings, seed=seed)
@@ -312,9 +316,7 @@ def run_demo(cfg: DemoConfig, out: Path, *, fresh: bool = False, log: Callable[[
                                      lambda: masker_train_stage(cfg.masker, d.size, paths.masker_set, paths.masker_run))
         masker["predict"] = runner.run("masks_predict", "predict the fine-tuning set's masks",
                                        lambda: predict_stage(masker["train"]["checkpoint"], paths.train_set, paths.predicted_masks))
-        masks = str(paths.predicted_masks)
-    else:
-        masks = str(paths.train_set / MASK_STORE_DIRNAME)
+    masks = str(paths.training_masks(cfg.masks))
     seeds = cfg.policy.training_seeds()
     several = len(seeds) > 1
     fine_tunes = finetune_stages(cfg)

@@ -25,6 +25,7 @@ from safetensors.torch import load_file
 
 from afp.checkpoint import CheckpointError
 from afp.config import load_config
+from afp.curves import read_jsonl
 from afp.trainer import finetune
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -97,16 +98,7 @@ def _single(dataset: Path, out: Path, steps: int, batch: int, sets: list[str], a
 
 
 def _trace(out: Path, rank: int) -> list[dict]:
-    p = out / "ranks" / f"rank{rank}.jsonl"
-    if not p.exists():
-        return []
-    rows = []
-    for line in p.read_text().splitlines():
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            pass  # a line being written
-    return rows
+    return read_jsonl(out / "ranks" / f"rank{rank}.jsonl")  # skips a line being written
 
 
 def _weights(out: Path, step: int) -> dict[str, torch.Tensor]:
